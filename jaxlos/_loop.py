@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import _metrics, _motor, _plant, _signals
+from . import _devices, _metrics, _motor, _plant, _signals
 from ._params import Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
 
@@ -283,6 +283,9 @@ Returns:
 def simulate_batch(
     params: Params, trace_every: int | None = None, checkpoint: bool = False
 ) -> SimResult:
-    """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`)."""
+    """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
+
+    With several jax devices the variants are split over them (`_devices.spread`)."""
     fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint)
-    return jax.vmap(fn)(params)
+    size = jax.tree_util.tree_leaves(params)[0].shape[0]
+    return jax.vmap(fn)(_devices.spread(params, size))

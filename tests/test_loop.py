@@ -5,6 +5,10 @@ Compiled functions are shared: one batch (and its stand-alone variants) serves t
 vmap, seed and divergence tests; one two-axis step serves the eager and scan tests.
 """
 
+import json
+import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -94,6 +98,43 @@ def test_diverged_variant_is_flagged_and_the_rest_kept(batch_run):
     # variants differ from each other (the batch is not one run repeated)
     assert metrics["rms_error_deg_s"][0] != metrics["rms_error_deg_s"][2]
     assert metrics["rms_error_deg_s"][0] != metrics["rms_error_deg_s"][3]
+
+
+SPREAD = """
+import json, os, sys
+import jax
+import numpy as np
+jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
+import jaxlos
+assert jax.device_count() == 2, jax.devices()
+case, out = sys.argv[1], sys.argv[4]
+variants, short = json.loads(sys.argv[2]), json.loads(sys.argv[3])
+arrays = {k: np.asarray(v) for k, v in variants.items()}
+params = jaxlos.params_from_dict(jaxlos.merge(jaxlos.read_toml(case), {**short, **arrays}), case)
+batched = jaxlos.batch(params, len(variants["sim.seed"]), jaxlos.load_config(case, short))
+result = jaxlos.simulate_batch(batched)
+m = result.metrics["pitch"]
+assert len(m["rms_error_deg_s"].sharding.device_set) == 2, m["rms_error_deg_s"].sharding
+np.savez(out, **{k: np.asarray(v) for k, v in m.items()})
+"""
+
+
+@pytest.mark.slow
+def test_batch_spread_over_two_devices_equals_one(batch_run, x64, tmp_path):
+    """With two jax devices `simulate_batch` splits the variants over them (in a
+    subprocess with two forced host devices); the metrics are those of one device,
+    the diverged variant included."""
+    out = tmp_path / "spread.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    args = [str(CASE2), json.dumps(VARIANTS), json.dumps(SHORT), str(out)]
+    subprocess.run([sys.executable, "-c", SPREAD, *args], env=env, check=True, timeout=600)
+    spread = np.load(out)
+    mine = jax.device_get(batch_run[1].metrics)["pitch"]
+    assert sorted(spread.files) == sorted(mine)
+    for name, value in mine.items():
+        np.testing.assert_allclose(
+            spread[name], np.asarray(value), **_tol(x64), equal_nan=True, err_msg=name
+        )
 
 
 def test_batch_does_not_recompile_for_new_values(batch_run, compile_log):

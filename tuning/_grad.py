@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxlos import spread
+
 from ._objective import objective_and_cotangent, objective_batch
 from ._rollout import rollout
 
@@ -71,6 +73,7 @@ def _forward(theta, params, static: Static):
     B = jax.tree_util.tree_leaves(params)[0].shape[0]
     rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, d, axis=0), params)
     tangents = jnp.tile(jnp.eye(d, dtype=theta.dtype), (B, 1))
+    rep, tangents = spread((rep, tangents), B * d)
 
     def one(p1, v):
         return jax.jvp(lambda th: _terms(th, p1, static), (theta,), (v,))
@@ -83,6 +86,8 @@ def _forward(theta, params, static: Static):
 
 def _reverse(theta, params, cotangent, static: Static):
     """Values ``(B, A, T)`` and ``d/dtheta sum(cotangent * values)``."""
+
+    params = spread(params, jax.tree_util.tree_leaves(params)[0].shape[0])
 
     def total(th):
         values = jax.vmap(lambda p1: _terms(th, p1, static))(params)
@@ -102,7 +107,8 @@ def _population(thetas, params, static: Static):
     P = thetas.shape[0]
     B = jax.tree_util.tree_leaves(params)[0].shape[0]
     rep = jax.tree_util.tree_map(lambda x: jnp.tile(x, (P,) + (1,) * (x.ndim - 1)), params)
-    flat = jax.vmap(_terms, in_axes=(0, 0, None))(jnp.repeat(thetas, B, axis=0), rep, static)
+    flat_thetas, rep = spread((jnp.repeat(thetas, B, axis=0), rep), P * B)
+    flat = jax.vmap(_terms, in_axes=(0, 0, None))(flat_thetas, rep, static)
     return flat.reshape((P, B) + flat.shape[1:])
 
 
