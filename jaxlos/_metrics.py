@@ -100,25 +100,33 @@ def update(acc: Accumulator, sim, out, k: int) -> Accumulator:
     )
 
 
+def _rms(mean_square):
+    """``sqrt`` with a zero derivative at 0 (the double-``where`` way): a plain sqrt's
+    derivative there is inf, times a zero tangent NaN (a loop that never moves). NaN
+    stays NaN (a diverged run)."""
+    positive = mean_square > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, mean_square, 1.0)), 0.0 * mean_square)
+
+
 def finalize(acc: Accumulator, sim, has_observer: bool) -> dict:
     """Metric name -> value (see `METRICS` for units)."""
     steady_n = jnp.maximum(acc.steady_n, 1)
     steady_time = steady_n * sim.rate_period
     m = {
-        "rms_error_deg_s": DEG * jnp.sqrt(acc.steady_e2 / steady_n),
+        "rms_error_deg_s": DEG * _rms(acc.steady_e2 / steady_n),
         "max_error_deg_s": DEG * acc.steady_max,
         "iae_deg": DEG * acc.iae,
         "itae_deg_s": DEG * acc.itae,
         "ise_deg2_s": DEG**2 * acc.ise,
         "settling_time_s": _settled_at(acc.last_out, sim.rate_period),
         "overshoot_deg_s": DEG * jnp.maximum(acc.overshoot, 0.0),
-        "rms_current_a": jnp.sqrt(acc.iq2 / acc.n),
+        "rms_current_a": _rms(acc.iq2 / acc.n),
         "chattering": acc.tv_cmd / steady_time,
-        "rate_ripple_deg_s": DEG * jnp.sqrt(acc.ripple2 / steady_n),
+        "rate_ripple_deg_s": DEG * _rms(acc.ripple2 / steady_n),
         "saturated_fraction": acc.n_sat / acc.n,
     }
     if has_observer:
-        m["dhat_rms_error"] = jnp.sqrt(acc.obs_e2 / steady_n)
+        m["dhat_rms_error"] = _rms(acc.obs_e2 / steady_n)
         m["observer_convergence_s"] = _settled_at(acc.obs_last_out, sim.rate_period)
     diverged = acc.bad | ~jnp.isfinite(m["rms_error_deg_s"])
     m["diverged"] = diverged

@@ -295,3 +295,15 @@ def test_scanning_the_public_step_reproduces_simulate(two_axis, x64):
     _leaves_close(mine, result.traces, **_tol(x64), what="traces")
     _leaves_close(state, result.final_state, **_tol(x64), what="final state")
     assert set(result.metrics) == {"yaw", "pitch"}
+
+
+def test_rms_metrics_have_finite_gradients_at_zero_and_keep_nan():
+    """A still loop has RMS error exactly 0: its gradient is 0, not NaN (a plain sqrt's
+    inf slope times a zero tangent); a diverged run's NaN stays NaN."""
+    from jaxlos._metrics import _rms
+
+    assert float(_rms(jnp.asarray(4.0))) == 2.0
+    assert float(jax.grad(_rms)(jnp.asarray(0.0))) == 0.0
+    assert float(jax.jacfwd(_rms)(jnp.asarray(0.0))) == 0.0
+    assert float(jax.grad(_rms)(jnp.asarray(4.0))) == 0.25
+    assert np.isnan(float(_rms(jnp.asarray(np.nan))))

@@ -73,29 +73,5 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
     out = {}
     for name, acc in zip(params.axes, accs):
         observer = CONTROLLERS[params.axis(name).controller].has_observer
-        out[name] = _safe_roots(_metrics.finalize(acc, sim, observer), acc)
+        out[name] = _metrics.finalize(acc, sim, observer)
     return out
-
-
-def _safe_sqrt(x):
-    """sqrt with a zero (not NaN) derivative at 0, the double-where way."""
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
-
-
-def _safe_roots(m: dict, acc) -> dict:
-    """The RMS metrics again, without NaN tangents where the RMS is exactly 0.
-
-    `jaxlos._metrics.finalize` takes a plain ``sqrt``: its derivative at 0 is inf, times a
-    zero tangent NaN (e.g. a still loop, s = 0 throughout). Same values as finalize's (a
-    test holds them equal to `jaxlos.simulate`).
-    """
-    steady_n = jnp.maximum(acc.steady_n, 1)
-    m = dict(m)
-    m["rms_error_deg_s"] = _metrics.DEG * _safe_sqrt(acc.steady_e2 / steady_n)
-    m["rms_current_a"] = _safe_sqrt(acc.iq2 / acc.n)
-    if "rate_ripple_deg_s" in m:
-        m["rate_ripple_deg_s"] = _metrics.DEG * _safe_sqrt(acc.ripple2 / steady_n)
-    if "dhat_rms_error" in m:
-        m["dhat_rms_error"] = _safe_sqrt(acc.obs_e2 / steady_n)
-    return m
