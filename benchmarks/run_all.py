@@ -30,17 +30,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 BATCHES = (1, 64, 1024, 4096, 16384)
 SCENARIOS = ("case2", "case1", "two_axis")
-# Optional XLA settings a user can put in XLA_FLAGS (before jax starts): compile each
-# whole simulation loop as one kernel instead of one kernel launch per fused op and
-# step, and give each core its own device so the batch is split without per-op threading.
-TUNED_XLA_FLAGS = (
-    "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000 "
-    "--xla_force_host_platform_device_count={cores}"
-)
+# Two settings of XLA, measured side by side: the one the ``jaxlos`` command starts with
+# (`jaxlos.cli.fast_xla_flags`: each while loop one kernel, one CPU device per core with
+# the batch split over them) and XLA's defaults, which code importing jaxlos gets unless
+# it sets XLA_FLAGS itself.
+SETTINGS = ("jaxlos", "default")
 TARGETS = dict(
     case2_f64_4096=4.5e7, case2_f32_4096=9e7, others_within=2.0, over_numpy=20.0,
     jacfwd_ratio=4.0, reverse_memory_bytes=2e9, compile_s=10.0,
 )  # fmt: skip
+
+
+def xla_flags(setting: str) -> str:
+    """XLA_FLAGS added for a setting ("" for XLA's defaults)."""
+    if setting == "default":
+        return ""
+    from jaxlos.cli import fast_xla_flags
+
+    return fast_xla_flags({})
 
 
 def plan(quick: bool, full: bool):
@@ -48,33 +55,35 @@ def plan(quick: bool, full: bool):
     tasks = []
     reps = 3 if quick else 5
     target = 1e6 if quick else 4e6
-    for scenario in SCENARIOS:
-        for dtype in ("float64", "float32"):
-            if quick and (scenario, dtype) != ("case2", "float64"):
-                batches = (4096,)
-            else:
-                batches = (64, 4096) if quick else BATCHES
-            kw = dict(scenario=scenario, dtype=dtype, batches=batches, target=target, reps=reps)
-            tasks.append((f"throughput {scenario} {dtype}", "jaxlos_throughput", kw, 900))
-    flags = TUNED_XLA_FLAGS.format(cores=os.cpu_count() or 1)
-    for scenario, dtype in [("case2", "float64"), ("case2", "float32"), ("two_axis", "float64")]:
-        batches = (4096,) if quick else (64, 1024, 4096, 16384)
-        kw = dict(scenario=scenario, dtype=dtype, batches=batches, target=target, reps=reps)
-        kw["xla_flags"] = flags
-        tasks.append(
-            (f"throughput {scenario} {dtype}, tuned XLA flags", "jaxlos_throughput", kw, 900)
-        )
+    for setting in SETTINGS:
+        for scenario in SCENARIOS:
+            for dtype in ("float64", "float32"):
+                main = (scenario, dtype) == ("case2", "float64")
+                if setting == "default" and not (scenario == "case2" or dtype == "float64"):
+                    continue  # XLA's defaults: Case 2 and the float64 loops
+                if quick:
+                    batches = (1024, 4096) if main else (4096,)
+                else:
+                    batches = BATCHES
+                kw = dict(scenario=scenario, dtype=dtype, batches=batches, target=target,
+                          reps=reps, xla_flags=xla_flags(setting), setting=setting)  # fmt: skip
+                tasks.append((f"throughput {scenario} {dtype} ({setting} XLA settings)",
+                              "jaxlos_throughput", kw, 900))  # fmt: skip
     tasks.append(("numpy and python baselines", "baselines", dict(reps=2 if quick else 3), 600))
     grad = dict(batch=64, n_rate=256, reps=2) if quick else dict(batch=256, n_rate=512, reps=3)
-    tasks.append(("gradient cost", "gradient_cost", grad, 900))
+    for setting in SETTINGS[:1] if quick else SETTINGS:
+        kw = dict(grad, xla_flags=xla_flags(setting), setting=setting)
+        tasks.append((f"gradient cost ({setting} XLA settings)", "gradient_cost", kw, 900))
     # 0.5 s and 2 s at 10 kHz; fewer variants for 2 s to keep the suite near 10 minutes.
+    flags = xla_flags("jaxlos")
     sizes = [(256, 5000)] if quick else [(1024, 5000), (512, 20000)]
     for mem_batch, n_rate in sizes:
         for mode in ("jacfwd", "reverse_checkpointed"):
-            kw = dict(mode=mode, batch=mem_batch, n_rate=n_rate, run=True)
+            kw = dict(mode=mode, batch=mem_batch, n_rate=n_rate, run=True, xla_flags=flags)
             tasks.append((f"memory {mode} {mem_batch}x{n_rate}", "gradient_memory", kw, 1200))
     for mode in ("reverse_checkpointed", "reverse_plain", "jacfwd"):
-        kw = dict(mode=mode, batch=4096, n_rate=20000, run=full and mode != "reverse_plain")
+        kw = dict(mode=mode, batch=4096, n_rate=20000, run=full and mode != "reverse_plain",
+                  xla_flags=flags)  # fmt: skip
         tasks.append((f"memory {mode} 4096x20000", "gradient_memory", kw, 3600))
     return tasks
 
@@ -89,7 +98,13 @@ def worker(name: str, kwargs: dict):
         "gradient_cost": gradient.gradient_cost,
         "gradient_memory": gradient.gradient_memory,
     }[name]
-    print("RESULT " + json.dumps(fn(**kwargs)), flush=True)
+    setting = kwargs.pop("setting", None)
+    kwargs.pop("xla_flags", None)  # run_task put them in this process' XLA_FLAGS
+    result = fn(**kwargs)
+    if setting:
+        for rec in result if isinstance(result, list) else [result]:
+            rec.update(setting=setting, xla_flags=os.environ.get("XLA_FLAGS", ""))
+    print("RESULT " + json.dumps(result), flush=True)
 
 
 def run_task(name, kwargs, timeout):
@@ -97,6 +112,8 @@ def run_task(name, kwargs, timeout):
     env = dict(os.environ)
     if kwargs.get("xla_flags"):
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + kwargs["xla_flags"]).strip()
+    if kwargs.get("setting") == "default":
+        env.pop("XLA_FLAGS", None)
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
@@ -118,43 +135,46 @@ def _sci(x):
     return "-" if x is None else f"{x:.2e}"
 
 
+SETTING_TITLE = {
+    "jaxlos": 'as the jaxlos command runs it (XLA_FLAGS="{flags}")',
+    "default": "with XLA's default settings (code importing jaxlos, XLA_FLAGS unset)",
+}
+
+
+def _by_setting(records):
+    """setting -> (scenario, dtype) -> batch -> record."""
+    out = {}
+    for rec in records:
+        setting = rec.get("setting", "default")
+        out.setdefault(setting, {}).setdefault((rec["scenario"], rec["dtype"]), {})[
+            rec["batch"]
+        ] = rec
+    return out
+
+
 def tables(results) -> str:
     """The markdown tables of a results dict."""
     lines = []
-    rows = {}
-    compile_s = {}
-    for rec in results["throughput"]:
-        if not rec.get("xla_flags"):
-            rows.setdefault((rec["scenario"], rec["dtype"]), {})[rec["batch"]] = rec
-    batches = sorted({b for r in rows.values() for b in r})
-    lines += ["Variant-steps/s of simulate_batch (median; compile time of the 4096 batch):", ""]
-    lines.append("| loop | dtype | " + " | ".join(f"B={b}" for b in batches) + " | compile s |")
-    lines.append("|---|---|" + "---|" * (len(batches) + 1))
-    for (scenario, dtype), recs in rows.items():
-        cells = [_sci(recs[b]["variant_steps_per_s"]) if b in recs else "-" for b in batches]
-        c = recs.get(4096, next(iter(recs.values())))["compile_s"]
-        compile_s[(scenario, dtype)] = c
-        lines.append(f"| {scenario} | {dtype} | " + " | ".join(cells) + f" | {c:.1f} |")
-    tuned = {}
-    for rec in results["throughput"]:
-        if rec.get("xla_flags"):
-            tuned.setdefault((rec["scenario"], rec["dtype"]), {})[rec["batch"]] = rec
-    if tuned:
-        flags = next(iter(next(iter(tuned.values())).values()))["xla_flags"]
-        tb = sorted({b for r in tuned.values() for b in r})
-        lines += ["", f'Same, with XLA_FLAGS="{flags}" (batch sharded over the devices):', ""]
-        lines.append("| loop | dtype | " + " | ".join(f"B={b}" for b in tb) + " | compile s |")
-        lines.append("|---|---|" + "---|" * (len(tb) + 1))
-        for (scenario, dtype), recs in tuned.items():
-            cells = [_sci(recs[b]["variant_steps_per_s"]) if b in recs else "-" for b in tb]
-            c = recs.get(4096, next(iter(recs.values())))["compile_s"]
+    rows = _by_setting(results["throughput"])
+    for setting, table in rows.items():
+        flags = next(iter(next(iter(table.values())).values())).get("xla_flags", "")
+        batches = sorted({b for r in table.values() for b in r})
+        title = SETTING_TITLE[setting].format(flags=flags)
+        lines += [f"Variant-steps/s of simulate_batch, {title}; median, compile time of the "
+                  "largest batch:", ""]  # fmt: skip
+        lines.append("| loop | dtype | " + " | ".join(f"B={b}" for b in batches) + " | compile s |")
+        lines.append("|---|---|" + "---|" * (len(batches) + 1))
+        for (scenario, dtype), recs in table.items():
+            cells = [_sci(recs[b]["variant_steps_per_s"]) if b in recs else "-" for b in batches]
+            c = recs[max(recs)]["compile_s"]
             lines.append(f"| {scenario} | {dtype} | " + " | ".join(cells) + f" | {c:.1f} |")
+        lines.append("")
     base = results.get("baselines")
     if base:
-        lines += ["", "Same Case 2 loop, float64, side by side (this run):", ""]
+        lines += ["Same Case 2 loop, float64, side by side (this run):", ""]
         lines.append("| implementation | batch | variant-steps/s | jaxlos / it |")
         lines.append("|---|---|---|---|")
-        jl = rows.get(("case2", "float64"), {})
+        jl = rows.get("jaxlos", rows.get("default", {})).get(("case2", "float64"), {})
         for rec in base["records"]:
             b = rec["batch"]
             ratio = jl[b]["variant_steps_per_s"] / rec["variant_steps_per_s"] if b in jl else None
@@ -162,9 +182,12 @@ def tables(results) -> str:
                 f"| {rec['implementation']} | {b} | {_sci(rec['variant_steps_per_s'])} | "
                 f"{_g(ratio)} |"
             )
-        for b in (1, 1024, 4096):
-            if b in jl:
-                lines.append(f"| jaxlos | {b} | {_sci(jl[b]['variant_steps_per_s'])} | 1 |")
+        for setting, table in rows.items():
+            for b, rec in sorted(table.get(("case2", "float64"), {}).items()):
+                if b in (1, 1024, 4096):
+                    lines.append(
+                        f"| jaxlos ({setting}) | {b} | {_sci(rec['variant_steps_per_s'])} | |"
+                    )
         chk = base["check"]
         lines.append("")
         lines.append(
@@ -176,28 +199,31 @@ def tables(results) -> str:
             )
             + ")"
         )
-    grad = results.get("gradient")
-    if grad and "functions" in grad:
+        lines.append("")
+    for grad in results.get("gradient", []):
+        if "functions" not in grad:
+            continue
         lines += [
-            "",
-            f"Gradient over 6 gains, Case 2, {grad['batch']} variants x {grad['horizon_s']} s "
-            f"(forward = the objective alone; forward vs reverse gradients agree to "
+            f"Gradient over 6 gains, Case 2, {grad['batch']} variants x {grad['horizon_s']} s, "
+            f"{grad.get('setting', 'default')} XLA settings (forward = the objective alone; "
+            "forward vs reverse gradients agree to "
             f"{grad['forward_vs_reverse_max_rel_diff']:.1e}):",
             "",
             "| function | seconds | ratio to forward | compile s |",
             "|---|---|---|---|",
-        ]
+        ]  # fmt: skip
         for name, rec in grad["functions"].items():
             lines.append(
                 f"| {name} | {rec['seconds']:.3g} | {rec['ratio_to_forward']:.2f} | "
                 f"{rec['compile_s']:.1f} |"
             )
+        lines.append("")
     mem = results.get("memory")
     if mem:
         lines += [
-            "",
-            "Memory of a gradient, each in a fresh process: peak resident memory while it runs,",
-            "resident memory just before (jax, code, inputs), XLA's planned temporaries:",
+            "Memory of a gradient (jaxlos XLA settings), each in a fresh process: peak resident",
+            "memory while it runs, resident memory just before (jax, code, inputs), XLA's",
+            "planned temporaries:",
             "",
             "| mode | variants x horizon | run peak RSS GB | RSS before GB | XLA temp GB | run s |",
             "|---|---|---|---|---|---|",
@@ -212,118 +238,64 @@ def tables(results) -> str:
                 f"{_g(rss / 1e9) if rss else 'not run'} | {rec['rss_ready_bytes'] / 1e9:.3g} | "
                 f"{rec['xla_temp_bytes'] / 1e9:.3g} | {_g(rec.get('run_s'))} |"
             )
-    lines += ["", "Targets (issue 5):", ""] + [f"- {t}" for t in targets(results, compile_s)]
+        lines.append("")
+    lines += ["Targets (issue 5):", ""] + [f"- {t}" for t in targets(results)]
     return "\n".join(lines)
 
 
-def targets(results, compile_s):
-    """One line per target: measured, target, met or not."""
+def targets(results):
+    """One line per target and XLA setting: measured, target, met or not."""
     out = []
-    rows, tuned = {}, {}
-    for rec in results["throughput"]:
-        key = (rec["scenario"], rec["dtype"], rec["batch"])
-        (tuned if rec.get("xla_flags") else rows)[key] = rec["variant_steps_per_s"]
 
     def line(what, value, goal, ok):
         return f"{what}: {value} (target {goal}) -> {'met' if ok else 'NOT met'}"
 
-    c2 = rows.get(("case2", "float64", 4096))
-    if c2:
-        out.append(
-            line(
-                "Case 2 float64 B=4096",
-                _sci(c2),
-                _sci(TARGETS["case2_f64_4096"]),
-                c2 >= TARGETS["case2_f64_4096"],
-            )
-        )
-        for sc in ("case1", "two_axis"):
-            v = rows.get((sc, "float64", 4096))
+    rows = _by_setting(results["throughput"])
+    for setting, table in rows.items():
+        tp = {k: {b: r["variant_steps_per_s"] for b, r in v.items()} for k, v in table.items()}
+        c2 = tp.get(("case2", "float64"), {}).get(4096)
+        for dtype, goal in (("float64", "case2_f64_4096"), ("float32", "case2_f32_4096")):
+            v = tp.get(("case2", dtype), {}).get(4096)
             if v:
+                ok = v >= TARGETS[goal]
                 out.append(
-                    line(
-                        f"{sc} float64 B=4096 within 2x of Case 2",
-                        f"{c2 / v:.2f}x slower",
-                        "<= 2x",
-                        c2 / v <= TARGETS["others_within"],
+                    line(f"[{setting}] Case 2 {dtype} B=4096", _sci(v), _sci(TARGETS[goal]), ok)
+                )
+        for sc in ("case1", "two_axis"):
+            v = tp.get((sc, "float64"), {}).get(4096)
+            if v and c2:
+                ok = c2 / v <= TARGETS["others_within"]
+                out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2",
+                                f"{c2 / v:.2f}x slower", "<= 2x", ok))  # fmt: skip
+        base = results.get("baselines")
+        if base and c2:
+            for rec in base["records"]:
+                if rec["implementation"] == "numpy" and rec["batch"] == 4096:
+                    r = c2 / rec["variant_steps_per_s"]
+                    ok = r >= TARGETS["over_numpy"]
+                    out.append(
+                        line(f"[{setting}] jaxlos / numpy at B=4096", f"{r:.1f}x", ">= 20x", ok)
                     )
-                )
-    for dtype, goal in (("float64", "case2_f64_4096"), ("float32", "case2_f32_4096")):
-        v = tuned.get(("case2", dtype, 4096))
-        if v:
-            out.append(
-                line(
-                    f"Case 2 {dtype} B=4096, tuned XLA flags",
-                    _sci(v),
-                    _sci(TARGETS[goal]),
-                    v >= TARGETS[goal],
-                )
-            )
-    c2f = rows.get(("case2", "float32", 4096))
-    if c2f:
-        out.append(
-            line(
-                "Case 2 float32 B=4096",
-                _sci(c2f),
-                _sci(TARGETS["case2_f32_4096"]),
-                c2f >= TARGETS["case2_f32_4096"],
-            )
-        )
-    base = results.get("baselines")
-    if base and c2:
-        for rec in base["records"]:
-            if rec["implementation"] == "numpy" and rec["batch"] == 4096:
-                r = c2 / rec["variant_steps_per_s"]
-                out.append(
-                    line(
-                        "jaxlos / numpy at B=4096",
-                        f"{r:.1f}x",
-                        ">= 20x",
-                        r >= TARGETS["over_numpy"],
-                    )
-                )
-    grad = results.get("gradient")
-    if grad and "functions" in grad:
+        worst = max(r[max(r)]["compile_s"] for r in table.values())
+        out.append(line(f"[{setting}] simulate compile (slowest loop)", f"{worst:.1f} s", "< 10 s",
+                        worst < TARGETS["compile_s"]))  # fmt: skip
+    for grad in results.get("gradient", []):
+        if "functions" not in grad:
+            continue
+        setting = grad.get("setting", "default")
         r = grad["functions"]["jacfwd"]["ratio_to_forward"]
-        out.append(
-            line(
-                "forward-mode gradient (6 gains) / forward",
-                f"{r:.2f}",
-                "<= 4",
-                r <= TARGETS["jacfwd_ratio"],
-            )
-        )
+        ok = r <= TARGETS["jacfwd_ratio"]
+        out.append(line(f"[{setting}] forward-mode gradient (6 gains) / forward", f"{r:.2f}",
+                        "<= 4", ok))  # fmt: skip
         worst = max(rec["compile_s"] for rec in grad["functions"].values())
-        out.append(
-            line(
-                "gradient compile (slowest)",
-                f"{worst:.1f} s",
-                "< 10 s",
-                worst < TARGETS["compile_s"],
-            )
-        )
+        out.append(line(f"[{setting}] gradient compile (slowest)", f"{worst:.1f} s", "< 10 s",
+                        worst < TARGETS["compile_s"]))  # fmt: skip
     for rec in results.get("memory", []):
         if rec.get("mode") == "reverse_checkpointed" and rec.get("batch") == 4096:
             v = rec.get("run_peak_rss_bytes") or rec["xla_temp_bytes"]
             src = "run peak RSS" if rec.get("run_peak_rss_bytes") else "XLA plan"
-            out.append(
-                line(
-                    f"checkpointed reverse 4096 x 2 s ({src})",
-                    f"{v / 1e9:.2f} GB",
-                    "< 2 GB",
-                    v < TARGETS["reverse_memory_bytes"],
-                )
-            )
-    if compile_s:
-        worst = max(compile_s.values())
-        out.append(
-            line(
-                "simulate compile (slowest loop)",
-                f"{worst:.1f} s",
-                "< 10 s",
-                worst < TARGETS["compile_s"],
-            )
-        )
+            out.append(line(f"checkpointed reverse 4096 x 2 s ({src})", f"{v / 1e9:.2f} GB",
+                            "< 2 GB", v < TARGETS["reverse_memory_bytes"]))  # fmt: skip
     return out
 
 
@@ -347,7 +319,8 @@ def main(argv=None):
     results = dict(
         command=" ".join(["python", "benchmarks/run_all.py"] + (argv or sys.argv[1:])),
         machine=dict(cpu=cpu_info(), python=platform.python_version()),
-        started=time.strftime("%Y-%m-%d %H:%M:%S"), throughput=[], memory=[], errors={},
+        started=time.strftime("%Y-%m-%d %H:%M:%S"), throughput=[], gradient=[], memory=[],
+        errors={},
     )  # fmt: skip
     t_start = time.perf_counter()
     for label, name, kwargs, timeout in plan(args.quick, args.full):
@@ -364,7 +337,7 @@ def main(argv=None):
         elif name == "baselines":
             results["baselines"] = dict(records=res[0], check=res[1])
         elif name == "gradient_cost":
-            results["gradient"] = res
+            results["gradient"].append(res)
         else:
             results["memory"].append(res)
         write_json(out / "results.json", results)

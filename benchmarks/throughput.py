@@ -17,11 +17,11 @@ def n_rate_for(batch: int, target: float, n_current: int = 2) -> int:
     return int(min(max(n, 32), 20000))
 
 
-def jaxlos_throughput(scenario, dtype, batches, target=4e6, reps=5, xla_flags=""):
+def jaxlos_throughput(scenario, dtype, batches, target=4e6, reps=5):
     """One record per batch size: variant-steps/s (median, best), compile seconds.
 
-    With several jax devices (``--xla_force_host_platform_device_count`` in ``xla_flags``,
-    which run_all puts in XLA_FLAGS of this process) the batch is sharded over them."""
+    The batch is built on the default device, as a user would; with several jax devices
+    (``--xla_force_host_platform_device_count``) `simulate_batch` splits it over them."""
     jax = h.setup_jax(dtype)
     import jaxlos
 
@@ -30,10 +30,6 @@ def jaxlos_throughput(scenario, dtype, batches, target=4e6, reps=5, xla_flags=""
     for batch in batches:
         params = h.load(scenario, n_rate_for(batch, target), dtype)
         pb = h.batched(params, batch)
-        if len(devices) > 1 and batch % len(devices) == 0:
-            mesh = jax.sharding.Mesh(np.array(devices), ("variants",))
-            spec = jax.sharding.PartitionSpec("variants")
-            pb = jax.device_put(pb, jax.sharding.NamedSharding(mesh, spec))
         compiled, compile_s = h.compile_timed(jaxlos.simulate_batch, pb)
         median, samples = h.time_calls(compiled, pb, reps=reps)
         out = compiled(pb)
@@ -50,7 +46,6 @@ def jaxlos_throughput(scenario, dtype, batches, target=4e6, reps=5, xla_flags=""
                 compile_s=compile_s,
                 seconds=samples,
                 diverged=diverged,
-                xla_flags=xla_flags,
                 devices=len(devices),
             )  # fmt: skip
         )
