@@ -69,6 +69,13 @@ def plan(quick: bool, full: bool):
                           reps=reps, xla_flags=xla_flags(setting), setting=setting)  # fmt: skip
                 tasks.append((f"throughput {scenario} {dtype} ({setting} XLA settings)",
                               "jaxlos_throughput", kw, 900))  # fmt: skip
+        for dtype in ("float64", "float32"):
+            batches = (4096,) if quick else (1024, 4096, 16384)
+            # 4x longer calls: the whole run_batch call is timed, host-side work included
+            kw = dict(dtype=dtype, batches=batches, target=4 * target, reps=reps,
+                      xla_flags=xla_flags(setting), setting=setting)  # fmt: skip
+            tasks.append((f"throughput k1 grid {dtype} ({setting} XLA settings)",
+                          "gain_grid_throughput", kw, 900))  # fmt: skip
     tasks.append(("numpy and python baselines", "baselines", dict(reps=2 if quick else 3), 600))
     grad = dict(batch=64, n_rate=256, reps=2) if quick else dict(batch=256, n_rate=512, reps=3)
     for setting in SETTINGS[:1] if quick else SETTINGS:
@@ -94,6 +101,7 @@ def worker(name: str, kwargs: dict):
 
     fn = {
         "jaxlos_throughput": throughput.jaxlos_throughput,
+        "gain_grid_throughput": throughput.gain_grid_throughput,
         "baselines": throughput.baselines,
         "gradient_cost": gradient.gradient_cost,
         "gradient_memory": gradient.gradient_memory,
@@ -254,13 +262,17 @@ def targets(results):
     for setting, table in rows.items():
         tp = {k: {b: r["variant_steps_per_s"] for b, r in v.items()} for k, v in table.items()}
         c2 = tp.get(("case2", "float64"), {}).get(4096)
-        for dtype, goal in (("float64", "case2_f64_4096"), ("float32", "case2_f32_4096")):
-            v = tp.get(("case2", dtype), {}).get(4096)
+        for (scenario, dtype), goal in (
+            (("case2", "float64"), "case2_f64_4096"),
+            (("case2", "float32"), "case2_f32_4096"),
+            (("case2 k1 grid (run_batch)", "float64"), "case2_f64_4096"),
+            (("case2 k1 grid (run_batch)", "float32"), "case2_f32_4096"),
+        ):
+            v = tp.get((scenario, dtype), {}).get(4096)
             if v:
                 ok = v >= TARGETS[goal]
-                out.append(
-                    line(f"[{setting}] Case 2 {dtype} B=4096", _sci(v), _sci(TARGETS[goal]), ok)
-                )
+                what = f"[{setting}] {scenario} {dtype} B=4096"
+                out.append(line(what, _sci(v), _sci(TARGETS[goal]), ok))
         for sc in ("case1", "two_axis"):
             v = tp.get((sc, "float64"), {}).get(4096)
             if v and c2:
@@ -332,7 +344,7 @@ def main(argv=None):
             if name == "gradient_memory":
                 results["memory"].append(dict(label=label, **res))
             continue
-        if name == "jaxlos_throughput":
+        if name in ("jaxlos_throughput", "gain_grid_throughput"):
             results["throughput"] += res
         elif name == "baselines":
             results["baselines"] = dict(records=res[0], check=res[1])

@@ -54,6 +54,52 @@ def jaxlos_throughput(scenario, dtype, batches, target=4e6, reps=5):
     return records
 
 
+def gain_grid_throughput(dtype, batches, target=4e6, reps=5):
+    """Case 2 over a grid of ``batch`` values of k1 through `jaxlos.sweep.run_batch`,
+    which passes the leaves no variant changes (disturbances, plant, other gains) once
+    for the whole batch: the common case of a sweep or a gain study. The time is the
+    whole call (host-side chunk, transfer, metrics back); compile time is the first
+    call's excess over the median."""
+    jax = h.setup_jax(dtype)
+    import time
+
+    import jaxlos
+    from jaxlos.sweep import _run
+
+    records = []
+    for batch in batches:
+        params = h.load("case2", n_rate_for(batch, target), dtype)
+        values = {"pitch.gains.k1": np.linspace(60.0, 240.0, batch)}
+        grid = jaxlos.batch(jaxlos.with_values(params, values), batch, reference=params)
+        grid = jax.tree_util.tree_map(lambda x: np.asarray(x), grid)
+        t0 = time.perf_counter()
+        out = _run.run_batch(grid, chunk_size=batch, dtype=dtype)
+        first = time.perf_counter() - t0
+        median, samples = h.time_python(
+            lambda g=grid, b=batch: _run.run_batch(g, chunk_size=b, dtype=dtype), reps
+        )
+        steps = h.variant_steps(params, batch)
+        shared = jax.tree_util.tree_leaves(_run.shared_leaves(grid))
+        records.append(
+            dict(
+                scenario="case2 k1 grid (run_batch)",
+                dtype=dtype,
+                batch=batch,
+                n_rate=params.sim.n_rate,
+                variant_steps_per_s=steps / median,
+                best_variant_steps_per_s=steps / min(samples),
+                compile_s=max(first - median, 0.0),
+                seconds=samples,
+                diverged=int(np.sum(out["pitch.diverged"])),
+                shared_leaves=f"{sum(shared)}/{len(shared)}",
+                devices=len(jax.devices()),
+            )  # fmt: skip
+        )
+        _run._COMPILED.clear()
+        jax.clear_caches()
+    return records
+
+
 def baselines(batches=(1024, 4096), n_rate_numpy=64, n_rate_python=400, reps=3):
     """The same Case 2 loop in numpy (vectorized over ``batches``) and in plain Python
     (one variant), and the check that the numpy loop is jaxlos' loop."""

@@ -12,6 +12,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -199,6 +200,11 @@ def test_draw_variants_and_run_batch():
     params = sweep.draw_variants(CASE2, draws, 4, seed=7, overrides=BASE)
     np.testing.assert_array_equal(params.plant.inertia_scale, values["plant.inertia_scale"])
     assert np.shape(params.plant.J_A_nominal) == (4, 3, 3)
+    # the two drawn leaves vary, every other leaf is passed once for the whole batch
+    shared = sweep._run.shared_leaves(params)
+    assert not shared.plant.inertia_scale and not shared.pitch.load.const
+    assert shared.plant.J_A_nominal and shared.pitch.gains.k1 and shared.sim.dt
+    assert sum(not s for s in jax.tree_util.tree_leaves(shared)) == 2
     metrics = sweep.run_batch(params, chunk_size=4)
     for i in range(4):
         ref = single_run("sosmc_ftdo", {k: v[i] for k, v in values.items()})

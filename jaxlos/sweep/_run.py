@@ -115,41 +115,70 @@ def _sharding(devices):
     return NamedSharding(mesh, PartitionSpec("variants"))
 
 
+def shared_leaves(params):
+    """Per leaf of a batched `Params`: True where every variant holds the same value.
+
+    Such a leaf (a disturbance or plant value the sweep does not vary) is passed once and
+    vmapped with ``in_axes=None``, so what depends only on it, such as the base-motion and
+    load sinusoids of every RK4 stage, is computed once per step for the whole chunk
+    instead of once per variant (benchmarks/README.md has the measured effect). With one
+    variant nothing is shared (vmap needs a mapped argument)."""
+    n = len(jax.tree_util.tree_leaves(params)[0])
+    return jax.tree_util.tree_map(
+        lambda x: n > 1 and bool(np.all(np.asarray(x) == np.asarray(x)[:1])), params
+    )
+
+
 def _metrics_only(params):
     return simulate(params).metrics
 
 
-def _compile(example, sharding, devices):
-    """The chunk function for arrays shaped like ``example``, compiled once per process."""
+def _compile(example, sharding, devices, shared):
+    """The chunk function for arrays shaped like ``example`` (``shared`` leaves without
+    the variant axis, replicated), compiled once per process."""
     leaves, treedef = jax.tree_util.tree_flatten(example)
     key = (
         treedef,
         tuple((x.shape, x.dtype.str) for x in leaves),
+        tuple(jax.tree_util.tree_leaves(shared)),
         tuple(d.id for d in devices),
     )
     if key not in _COMPILED:
+        replicated = NamedSharding(sharding.mesh, PartitionSpec())
+        shardings = jax.tree_util.tree_map(lambda s: replicated if s else sharding, shared)
         abstract = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), example
+            lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), example, shardings
         )
-        fn = jax.jit(jax.vmap(_metrics_only), in_shardings=sharding, out_shardings=sharding)
+        axes = jax.tree_util.tree_map(lambda s: None if s else 0, shared)
+        fn = jax.jit(
+            jax.vmap(_metrics_only, in_axes=(axes,)),
+            in_shardings=(shardings,),
+            out_shardings=sharding,
+        )
         _COMPILED[key] = fn.lower(abstract).compile()
     return _COMPILED[key]
 
 
-def _chunk_host(params, rows_lo, rows_hi, size, dtype):
-    def take(x):
+def _chunk_host(params, rows_lo, rows_hi, size, dtype, shared):
+    def take(x, s):
+        if s:
+            return _host(np.asarray(x[0]), dtype)
         y = np.asarray(x[rows_lo:rows_hi])
         if len(y) < size:  # pad with the last variant: a real, finite run
             y = np.concatenate([y, np.repeat(y[-1:], size - len(y), axis=0)])
         return _host(y, dtype)
 
-    return jax.tree_util.tree_map(take, params)
+    return jax.tree_util.tree_map(take, params, shared)
 
 
-def _to_devices(host, sharding):
-    return jax.tree_util.tree_map(
-        lambda a: jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx]), host
-    )
+def _to_devices(host, sharding, shared):
+    replicated = NamedSharding(sharding.mesh, PartitionSpec())
+
+    def put(a, s):
+        sh = replicated if s else sharding
+        return jax.make_array_from_callback(a.shape, sh, lambda idx: a[idx])
+
+    return jax.tree_util.tree_map(put, host, shared)
 
 
 def _fetch(x):
@@ -168,10 +197,10 @@ def metric_names(axes, controllers) -> list:
     return [f"{a}.{m}" for a in axes for m in names]
 
 
-def run_chunk(compiled, params, chunk: Chunk, dtype, sharding) -> dict:
+def run_chunk(compiled, params, chunk: Chunk, dtype, sharding, shared) -> dict:
     """Metrics of one chunk: ``axis.metric`` -> array of ``hi - lo`` values."""
-    host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype)
-    out = compiled(_to_devices(host, sharding))
+    host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype, shared)
+    out = compiled(_to_devices(host, sharding, shared))
     n = chunk.hi - chunk.lo
     return {f"{a}.{m}": _fetch(v)[:n] for a, metrics in out.items() for m, v in metrics.items()}
 
@@ -197,11 +226,12 @@ def run_batch(
         len(devices),
     )
     sharding = _sharding(devices)
+    shared = shared_leaves(params)
     out = {}
     for chunk in _progress(chunks, progress, "batch"):
-        host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype)
-        compiled = _compile(host, sharding, devices)
-        for k, v in run_chunk(compiled, params, chunk, dtype, sharding).items():
+        host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype, shared)
+        compiled = _compile(host, sharding, devices, shared)
+        for k, v in run_chunk(compiled, params, chunk, dtype, sharding, shared).items():
             out.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -335,6 +365,7 @@ def run_sweep(
                     diverged += int(np.sum(got["diverged"]))
 
     sharding = _sharding(devices)
+    shared = [shared_leaves(g.params) for g in variants.groups]
     compiled, compile_s, run_s, steps_run = {}, 0.0, 0.0, 0
     memory = {}
     todo = [c for c in chunks if c.index not in done]
@@ -345,12 +376,12 @@ def run_sweep(
         c = replace(c, size=-(-c.size // n_dev) * n_dev)
         if c.group not in compiled:
             t0 = time.perf_counter()
-            example = _chunk_host(g.params, c.lo, c.lo + 1, c.size, dtype)
-            compiled[c.group] = _compile(example, sharding, devices)
+            example = _chunk_host(g.params, c.lo, c.lo + 1, c.size, dtype, shared[c.group])
+            compiled[c.group] = _compile(example, sharding, devices, shared[c.group])
             compile_s += time.perf_counter() - t0
             memory[c.group] = _check_memory(compiled[c.group], budget, spec.source)
         t0 = time.perf_counter()
-        metrics = run_chunk(compiled[c.group], g.params, c, dtype, sharding)
+        metrics = run_chunk(compiled[c.group], g.params, c, dtype, sharding, shared[c.group])
         run_s += time.perf_counter() - t0
         steps_run += (c.hi - c.lo) * g.steps
         metrics["diverged"] = np.any([metrics[f"{a}.diverged"] for a in variants.axes], axis=0)
