@@ -182,20 +182,21 @@ def tables(results) -> str:
         lines += ["Same Case 2 loop, float64, side by side (this run):", ""]
         lines.append("| implementation | batch | variant-steps/s | jaxlos / it |")
         lines.append("|---|---|---|---|")
-        jl = rows.get("jaxlos", rows.get("default", {})).get(("case2", "float64"), {})
+        ours = rows.get("jaxlos", rows.get("default", {}))
         for rec in base["records"]:
             b = rec["batch"]
+            jl = ours.get((rec.get("scenario", "case2"), "float64"), {})
             ratio = jl[b]["variant_steps_per_s"] / rec["variant_steps_per_s"] if b in jl else None
             lines.append(
                 f"| {rec['implementation']} | {b} | {_sci(rec['variant_steps_per_s'])} | "
                 f"{_g(ratio)} |"
             )
         for setting, table in rows.items():
-            for b, rec in sorted(table.get(("case2", "float64"), {}).items()):
-                if b in (1, 1024, 4096):
-                    lines.append(
-                        f"| jaxlos ({setting}) | {b} | {_sci(rec['variant_steps_per_s'])} | |"
-                    )
+            for scenario in ("case2", "case2 k1 grid (run_batch)"):
+                for b, rec in sorted(table.get((scenario, "float64"), {}).items()):
+                    if b in (1, 1024, 4096):
+                        v = _sci(rec["variant_steps_per_s"])
+                        lines.append(f"| jaxlos {scenario} ({setting}) | {b} | {v} | |")
         chk = base["check"]
         lines.append("")
         lines.append(
@@ -280,14 +281,12 @@ def targets(results):
                 out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2",
                                 f"{c2 / v:.2f}x slower", "<= 2x", ok))  # fmt: skip
         base = results.get("baselines")
-        if base and c2:
-            for rec in base["records"]:
-                if rec["implementation"] == "numpy" and rec["batch"] == 4096:
-                    r = c2 / rec["variant_steps_per_s"]
-                    ok = r >= TARGETS["over_numpy"]
-                    out.append(
-                        line(f"[{setting}] jaxlos / numpy at B=4096", f"{r:.1f}x", ">= 20x", ok)
-                    )
+        for rec in base["records"] if base else []:
+            ours = tp.get((rec.get("scenario", "case2"), "float64"), {}).get(4096)
+            if rec["implementation"].startswith("numpy") and rec["batch"] == 4096 and ours:
+                r = ours / rec["variant_steps_per_s"]
+                what = f"[{setting}] jaxlos / {rec['implementation']} at B=4096"
+                out.append(line(what, f"{r:.1f}x", ">= 20x", r >= TARGETS["over_numpy"]))
         worst = max(r[max(r)]["compile_s"] for r in table.values())
         out.append(line(f"[{setting}] simulate compile (slowest loop)", f"{worst:.1f} s", "< 10 s",
                         worst < TARGETS["compile_s"]))  # fmt: skip
