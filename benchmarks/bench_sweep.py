@@ -1,15 +1,18 @@
 """Sweep benchmarks.
 
 1. Overhead: sweep (a) (configs/sweep_load.toml: 64 x 64 load amplitude x frequency =
-   4096 variants x 4 controllers) at Case 2's horizon (2 s), against the bare batched
-   simulate call (`jaxlos.simulate_batch`, compiled ahead) on the same variants. Both
-   exclude compilation; the sweep's time includes building the variants, chunking, the
-   device transfer, saving chunks and writing the table (not the pictures).
+   4096 variants x 4 controllers) at Case 2's horizon (2 s), against the bare compiled
+   call the sweep makes for each chunk (its chunk function, compiled ahead, inputs
+   already on the devices), and against `jaxlos.simulate_batch` on the same variants
+   (every leaf per variant, where the sweep passes unvaried leaves once). All exclude
+   compilation; the sweep's time includes building the variants, chunking, the device
+   transfer, saving chunks and writing the table (not the pictures).
 2. Memory: a 1e6-variant sweep at a short horizon in a fresh process, its peak RSS
    against the memory budget.
 
     python benchmarks/bench_sweep.py [overhead|memory|all] [--horizon 2.0] [--budget 0.25]
 
+It runs with the XLA settings of the ``jaxlos`` command (`jaxlos.cli.fast_xla_flags`).
 The machine's cores may be shared with other work: timings are noisy; run it on an idle
 machine for numbers to quote.
 """
@@ -42,17 +45,38 @@ def overhead(horizon):
     dtype = np.dtype(spec.dtype)
     print(f"{variants.n} variants in {len(variants.groups)} groups, horizon {horizon} s, {dtype}")
 
-    # bare: one simulate_batch call per controller, compiled ahead
-    bare_s, compiled = 0.0, []
+    from jaxlos.sweep import _run
+
+    steps = sum(len(g.rows) * g.steps for g in variants.groups)
+    devices = jax.devices()
+    sharding = _run._sharding(devices)
+
+    def timed(calls):
+        total = 0.0
+        for fn, arg in calls:
+            jax.block_until_ready(fn(arg))  # warm
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(arg))
+            total += time.perf_counter() - t0
+        return total
+
+    # bare: the sweep's own chunk function per controller, whole group as one chunk
+    calls = []
+    for g in variants.groups:
+        shared = _run.shared_leaves(g.params)
+        n = len(g.rows)
+        host = _run._chunk_host(g.params, 0, n, n, dtype, shared)
+        calls.append((_run._compile(host, sharding, devices, shared),
+                      _run._to_devices(host, sharding, shared)))  # fmt: skip
+    bare_s = timed(calls)
+    print(f"bare chunk calls: {bare_s:.2f} s, {steps / bare_s:.3g} variant-steps/s")
+    calls = []
     for g in variants.groups:
         p = jaxlos.cast(g.params, dtype)
-        compiled.append((jaxlos.simulate_batch.lower(p).compile(), p))
-    for c, p in compiled:
-        t0 = time.perf_counter()
-        jax.block_until_ready(c(p).metrics)
-        bare_s += time.perf_counter() - t0
-    steps = sum(len(g.rows) * g.steps for g in variants.groups)
-    print(f"bare simulate_batch: {bare_s:.2f} s, {steps / bare_s:.3g} variant-steps/s")
+        calls.append((jaxlos.simulate_batch.lower(p).compile(), p))
+    batch_s = timed(calls)
+    print(f"simulate_batch (every leaf per variant): {batch_s:.2f} s, "
+          f"{steps / batch_s:.3g} variant-steps/s")  # fmt: skip
 
     with tempfile.TemporaryDirectory() as tmp:
         res = sweep.run_sweep(spec, out=Path(tmp) / "a", progress=False, plots=False)
@@ -67,7 +91,8 @@ def overhead(horizon):
         f"overhead vs bare: chunks {100 * (s['run_s'] / bare_s - 1):+.1f}%, "
         f"everything but compile {100 * (work / bare_s - 1):+.1f}%"
     )
-    return dict(bare_s=bare_s, sweep=s, overhead_pct=100 * (work / bare_s - 1))
+    return dict(bare_s=bare_s, simulate_batch_s=batch_s, sweep=s,
+                overhead_pct=100 * (work / bare_s - 1))  # fmt: skip
 
 
 def _rss_gb():
@@ -149,6 +174,10 @@ def memory(n_side, budget, horizon):
 
 
 def main():
+    sys.path.insert(0, str(ROOT))
+    from jaxlos.cli import fast_xla_flags
+
+    os.environ["XLA_FLAGS"] = fast_xla_flags(os.environ)  # before jax starts; children too
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("what", nargs="?", default="all",
                     choices=["overhead", "memory", "all", "memory-child"])  # fmt: skip
