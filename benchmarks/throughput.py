@@ -112,41 +112,31 @@ def baselines(batches=(1024, 4096), n_rate_numpy=64, n_rate_python=400, reps=3):
     params = h.load("case2", n_rate_numpy, "float64")  # gyro noise on, as in the jaxlos rows
     gyro_std = float(params.sim.gyro_std)
     for batch in batches:
-        case = ref.case_from_params(jaxlos.batch(params, batch))
-        zeros = np.zeros(batch)
-        run = functools.partial(
-            ref.simulate, case, params.sim.n_rate, ref.NUMPY, zeros, gyro_std=gyro_std
-        )
-        median, samples = h.time_python(run, reps)
-        steps = h.variant_steps(params, batch)
-        records.append(
-            dict(
-                scenario="case2",
-                dtype="float64",
-                batch=batch,
-                implementation="numpy",
-                variant_steps_per_s=steps / median,
-                seconds=samples,
-            )  # fmt: skip
-        )
-        # the k1 grid of `gain_grid_throughput`: numpy broadcasts the unvaried values as
-        # scalars, as run_batch shares them
+        # every value per variant; and the k1 grid of `gain_grid_throughput`, where numpy
+        # broadcasts the unvaried values as scalars, as run_batch shares them
         k1 = np.linspace(60.0, 240.0, batch)
-        case = ref.case_from_params(jaxlos.with_values(params, {"pitch.gains.k1": k1}))
-        run = functools.partial(
-            ref.simulate, case, params.sim.n_rate, ref.NUMPY, zeros, gyro_std=gyro_std
-        )
-        median, samples = h.time_python(run, reps)
-        records.append(
-            dict(
-                scenario="case2 k1 grid (run_batch)",
-                dtype="float64",
-                batch=batch,
-                implementation="numpy k1 grid",
-                variant_steps_per_s=steps / median,
-                seconds=samples,
+        cases = {
+            ("case2", "numpy"): ref.case_from_params(jaxlos.batch(params, batch)),
+            ("case2 k1 grid (run_batch)", "numpy k1 grid"): ref.case_from_params(
+                jaxlos.with_values(params, {"pitch.gains.k1": k1})
+            ),
+        }
+        for (scenario, implementation), case in cases.items():
+            run = functools.partial(
+                ref.simulate, case, params.sim.n_rate, ref.NUMPY, np.zeros(batch),
+                gyro_std=gyro_std,
             )  # fmt: skip
-        )
+            median, samples = h.time_python(run, reps)
+            records.append(
+                dict(
+                    scenario=scenario,
+                    dtype="float64",
+                    batch=batch,
+                    implementation=implementation,
+                    variant_steps_per_s=h.variant_steps(params, batch) / median,
+                    seconds=samples,
+                )  # fmt: skip
+            )
     one = h.load("case2", n_rate_python, "float64")
     case = ref.case_from_params(jaxlos.batch(one, 1), index=0)
     run = functools.partial(ref.simulate, case, one.sim.n_rate, ref.PYTHON, gyro_std=gyro_std)
