@@ -143,6 +143,28 @@ def test_screen_starts_from_the_best_scored_candidate(job, problem, tmp_path):
     assert result.exact_final <= s["best"]
 
 
+def test_worse_exact_point_sends_the_run_back_to_the_best(job, problem, tmp_path):
+    """Steps of e^3 in every gain make the exact objective worse: at such an evaluation
+    the run returns to the best gains so far (and keeps them as its result)."""
+    o = replace(job.optimizer, learning_rate=3.0, clip_norm=1e9, schedule="constant",
+                steps=3, eval_every=1, checkpoint_every=3, screen=1)  # fmt: skip
+    result = run_grad(replace(job, optimizer=o), problem, tmp_path / "out", progress=False)
+    assert result.restarts, [row["exact"] for row in result.history]
+    names = problem.tuned.names
+    best, best_gains = result.exact_initial, problem.tuned.as_dict(problem.tuned.from_theta(
+        problem.tuned.init_theta()))  # fmt: skip
+    for row in result.history:
+        gains = {n: row[n] for n in names}
+        if row["step"] in result.restarts:
+            assert not row["exact"] < best
+            for n in names:
+                assert gains[n] == pytest.approx(best_gains[n], rel=1e-6), n
+        else:
+            assert row["exact"] < best
+            best, best_gains = row["exact"], gains
+    assert result.exact_final == best
+
+
 class Interrupt(Exception):
     pass
 

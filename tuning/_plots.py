@@ -50,6 +50,14 @@ def convergence(result, path):
     if skipped.any():
         top.plot(step[skipped], np.zeros(skipped.sum()) + np.nanmin(exact), "x", color="k",
                  label="skipped (non-finite)")  # fmt: skip
+    for i, r in enumerate(getattr(result, "restarts", [])):
+        top.axvline(
+            r,
+            color="tab:red",
+            ls=":",
+            lw=0.8,
+            label="worse: back to the best, optimizer restarted" if i == 0 else None,
+        )
     top.set_yscale("log")
     top.set_ylabel("training objective")
     top.set_title(f"Convergence ({result.method}); result from step {result.selected_step}")
