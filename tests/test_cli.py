@@ -1,6 +1,9 @@
 """The command line as a user runs it: files written, contracts kept, bad input refused."""
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -38,6 +41,47 @@ def test_simulate_writes_the_contract(sim_all):
     assert metrics["pid"]["pitch"]["rms_error_deg_s"] == pytest.approx(np.sqrt(np.mean(e**2)))
     for png in ("rate_pitch.png", "iq_pitch.png", "dhat_pitch_sosmc_ftdo.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_fast_xla_flags_keep_the_users_own():
+    cores = len(os.sched_getaffinity(0))
+    flags = cli.fast_xla_flags({})
+    assert f"--xla_force_host_platform_device_count={cores}" in flags
+    assert "xla_cpu_small_while_loop_byte_threshold=1000000000" in flags
+    mine = "--xla_force_host_platform_device_count=1 --xla_cpu_enable_fast_math=false"
+    flags = cli.fast_xla_flags({"XLA_FLAGS": mine})
+    assert flags.startswith(mine) and flags.count("device_count") == 1
+    assert "small_while_loop" in flags
+
+
+CONSOLE = """
+import sys, jax
+from jaxlos import cli
+rc = cli.main(sys.argv[1:])
+print("DEVICES", jax.device_count())
+sys.exit(rc)
+"""
+
+
+@pytest.mark.slow
+def test_console_entry_point_runs_with_its_xla_settings(sim_all, tmp_path, x64):
+    """`jaxlos simulate` as the console script runs it (a fresh process: float64, one CPU
+    device per core, whole-loop kernels) gives the in-process numbers."""
+    out = tmp_path / "console"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    args = ["simulate", "configs/case2.toml", "--controller", "all", "--out", str(out), *SHORT]
+    proc = subprocess.run([sys.executable, "-c", CONSOLE, *args], env=env, check=True,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert f"DEVICES {len(os.sched_getaffinity(0))}" in proc.stdout
+    theirs = json.loads((out / "metrics.json").read_text())
+    mine = json.loads((sim_all[1] / "metrics.json").read_text())
+    assert theirs.keys() == mine.keys()
+    for name in mine:
+        # in float32 test runs only the RMS error is compared (the command runs float64)
+        keys = mine[name]["pitch"] if x64 else ["rms_error_deg_s"]
+        for key in keys:
+            value, got = mine[name]["pitch"][key], theirs[name]["pitch"][key]
+            assert got == pytest.approx(value, rel=1e-9 if x64 else 2e-2, abs=1e-9), (name, key)
 
 
 def test_simulate_refuses_to_overwrite(sim_all, capsys):
