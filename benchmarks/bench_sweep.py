@@ -49,7 +49,7 @@ def overhead(horizon):
 
     steps = sum(len(g.rows) * g.steps for g in variants.groups)
     devices = jax.devices()
-    sharding = _run._sharding(devices)
+    sharding = _run.variant_sharding(devices)
 
     def timed(calls):
         total = 0.0

@@ -17,10 +17,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
 from .. import _io
 from .._config import ConfigError
+from .._devices import variant_sharding
 from .._loop import init_state, simulate
 from .._metrics import METRICS, OBSERVER_METRICS
 from ..controllers import CONTROLLERS
@@ -110,11 +111,6 @@ def default_chunk(devices) -> int:
     return per_device * len(devices)
 
 
-def _sharding(devices):
-    mesh = Mesh(np.asarray(devices), ("variants",))
-    return NamedSharding(mesh, PartitionSpec("variants"))
-
-
 def shared_leaves(params):
     """Per leaf of a batched `Params`: True where every variant holds the same value.
 
@@ -144,8 +140,7 @@ def _compile(example, sharding, devices, shared):
         tuple(d.id for d in devices),
     )
     if key not in _COMPILED:
-        replicated = NamedSharding(sharding.mesh, PartitionSpec())
-        shardings = jax.tree_util.tree_map(lambda s: replicated if s else sharding, shared)
+        shardings = _leaf_shardings(sharding, shared)
         abstract = jax.tree_util.tree_map(
             lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), example, shardings
         )
@@ -171,14 +166,18 @@ def _chunk_host(params, rows_lo, rows_hi, size, dtype, shared):
     return jax.tree_util.tree_map(take, params, shared)
 
 
-def _to_devices(host, sharding, shared):
+def _leaf_shardings(sharding, shared):
+    """Per leaf: split over the devices, or replicated on each for a ``shared`` one."""
     replicated = NamedSharding(sharding.mesh, PartitionSpec())
+    return jax.tree_util.tree_map(lambda s: replicated if s else sharding, shared)
 
-    def put(a, s):
-        sh = replicated if s else sharding
-        return jax.make_array_from_callback(a.shape, sh, lambda idx: a[idx])
 
-    return jax.tree_util.tree_map(put, host, shared)
+def _to_devices(host, sharding, shared):
+    return jax.tree_util.tree_map(
+        lambda a, sh: jax.make_array_from_callback(a.shape, sh, lambda idx: a[idx]),
+        host,
+        _leaf_shardings(sharding, shared),
+    )
 
 
 def _fetch(x):
@@ -225,7 +224,7 @@ def run_batch(
         chunk_size or default_chunk(devices),
         len(devices),
     )
-    sharding = _sharding(devices)
+    sharding = variant_sharding(devices)
     shared = shared_leaves(params)
     out = {}
     for chunk in _progress(chunks, progress, "batch"):
@@ -364,7 +363,7 @@ def run_sweep(
                     _store(results, _rows(variants, c), got, variants.n)
                     diverged += int(np.sum(got["diverged"]))
 
-    sharding = _sharding(devices)
+    sharding = variant_sharding(devices)
     shared = [shared_leaves(g.params) for g in variants.groups]
     compiled, compile_s, run_s, steps_run = {}, 0.0, 0.0, 0
     memory = {}
