@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checkpoint
-from ._train import Clock, Result, _bar, initial_scores
+from ._train import Clock, Result, _bar, finish, initial_scores
 
 
 def _allow_rank_promotion():
@@ -101,11 +101,4 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
         if on_step is not None:
             on_step(k + 1)
     bar.close()
-    return Result(
-        method="cmaes", theta=np.asarray(best_theta), initial_theta=theta0,
-        history=state["history"], skipped=state["skipped"], exact_initial=exact0,
-        exact_final=float(state["best"]), selected_step=int(state["best_step"]),
-        elapsed_s=clock.tick(), compile_s=compile_before + ev.compile_s,
-        variant_steps=ev.variant_steps,
-        memory={f"{k[0]}[{k[1]}]": v for k, v in ev.memory.items()},
-    )  # fmt: skip
+    return finish("cmaes", ev, clock, state, best_theta, theta0, exact0, compile_before)

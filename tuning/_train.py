@@ -50,6 +50,18 @@ def make_optimizer(job) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.clip_norm), base), lr
 
 
+def finish(method, ev, clock, state, best_theta, theta0, exact0, compile_before, **extra):
+    """The `Result` of a run (both methods) from its loop state."""
+    return Result(
+        method=method, theta=np.asarray(best_theta), initial_theta=theta0,
+        history=state["history"], skipped=state["skipped"], exact_initial=exact0,
+        exact_final=float(state["best"]), selected_step=int(state["best_step"]),
+        elapsed_s=clock.tick(), compile_s=compile_before + ev.compile_s,
+        variant_steps=ev.variant_steps,
+        memory={f"{k[0]}[{k[1]}]": v for k, v in ev.memory.items()}, **extra,
+    )  # fmt: skip
+
+
 class Clock:
     """Wall-clock of a run with the evaluator's compile time taken out."""
 
@@ -183,15 +195,8 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
         if on_step is not None:
             on_step(k + 1)
     bar.close()
-    return Result(
-        method="grad", theta=np.asarray(best_theta), initial_theta=theta0,
-        history=state["history"], skipped=state["skipped"], exact_initial=exact0,
-        exact_final=float(state["best"]), selected_step=int(state["best_step"]),
-        elapsed_s=clock.tick(), compile_s=compile_before + ev.compile_s,
-        variant_steps=ev.variant_steps,
-        memory={f"{k[0]}[{k[1]}]": v for k, v in ev.memory.items()},
-        screen=state["screen"], restarts=state["restarts"],
-    )  # fmt: skip
+    return finish("grad", ev, clock, state, best_theta, theta0, exact0, compile_before,
+                  screen=state["screen"], restarts=state["restarts"])  # fmt: skip
 
 
 def _value_and_grad(ev, vset, theta, eps, seeds):
