@@ -9,6 +9,7 @@ from ._config import load_config as load_config
 from ._config import merge as merge
 from ._config import params_from_dict as params_from_dict
 from ._config import read_toml as read_toml
+from ._devices import map_variants as map_variants
 from ._devices import spread as spread
 from ._gimbal import gimbal_rates as gimbal_rates
 from ._gimbal import joint_accelerations as joint_accelerations

@@ -9,7 +9,10 @@ device per core (``XLA_FLAGS=--xla_force_host_platform_device_count=N``, which t
 device using every core).
 """
 
+import os
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -30,3 +33,71 @@ def spread(tree, size: int):
         return tree
     sharding = variant_sharding()
     return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+
+
+# Variants per device in one pass of the simulation loop. Measured (benchmarks/README.md):
+# with each loop compiled as one kernel the loop is bound by the traffic between the
+# cache and the arrays of the batch (every per-variant parameter is read again in each
+# fused loop), and 64-256 variants per device keep a pass in the core's cache: Case 2 at
+# 4096 variants 2.3e7 -> 2.7e7 variant-steps/s. With XLA's defaults every fused loop is
+# a separately launched kernel and chunks that small are 2x slower, so none are used.
+CHUNK_PER_DEVICE = 128
+
+
+def loops_are_one_kernel() -> bool:
+    """Whether XLA compiles each simulation loop into one kernel: the CPU backend with the
+    ``xla_cpu_small_while_loop_byte_threshold`` option that the ``jaxlos`` command sets
+    (`jaxlos.cli.fast_xla_flags`). XLA reads ``XLA_FLAGS`` when its backend starts."""
+    return jax.default_backend() == "cpu" and "xla_cpu_small_while_loop_byte_threshold" in (
+        os.environ.get("XLA_FLAGS", "")
+    )
+
+
+def chunk_size(size: int) -> int:
+    """Variants per pass of the loop for a batch of ``size`` (``size``: one pass)."""
+    target = CHUNK_PER_DEVICE * jax.device_count()
+    if not loops_are_one_kernel() or size <= target:
+        return size
+    return target
+
+
+def map_variants(fn, tree, in_axes=0):
+    """``jax.vmap(fn, in_axes=(in_axes,))(tree)``, spread over the devices (`spread`), in
+    passes of `chunk_size` variants one after the other (``jax.lax.map``).
+
+    ``in_axes`` is 0 or, per leaf of ``tree``, 0 (one value per variant) or None (one
+    value for all). A batch that is not a multiple of the chunk is padded with copies of
+    its last variant, whose results are dropped.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    axes = [0] * len(leaves) if in_axes == 0 else treedef.flatten_up_to(in_axes)
+    mapped = [i for i, a in enumerate(axes) if a is not None]
+    size = leaves[mapped[0]].shape[0]
+
+    def run(batch):
+        def one(*values):
+            full = list(leaves)
+            for i, v in zip(mapped, values):
+                full[i] = v
+            return fn(jax.tree_util.tree_unflatten(treedef, full))
+
+        return jax.vmap(one)(*spread(batch, batch[0].shape[0]))
+
+    batch = [leaves[i] for i in mapped]
+    chunk = chunk_size(size)
+    if chunk == size:
+        return run(batch)
+    n = -(-size // chunk)
+    pad = n * chunk - size
+
+    def to_passes(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+        # Variant b = j * n + i goes to pass i, position j: each device's contiguous share
+        # of the variants stays on it.
+        return jnp.moveaxis(x.reshape((chunk, n) + x.shape[1:]), 1, 0)
+
+    out = jax.lax.map(run, [to_passes(x) for x in batch])
+    return jax.tree_util.tree_map(
+        lambda y: jnp.moveaxis(y, 0, 1).reshape((n * chunk,) + y.shape[2:])[:size], out
+    )

@@ -285,7 +285,7 @@ def simulate_batch(
 ) -> SimResult:
     """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
 
-    With several jax devices the variants are split over them (`_devices.spread`)."""
+    With several jax devices the variants are split over them; where XLA compiles the loop
+    as one kernel, they run in cache-sized passes (`_devices.map_variants`)."""
     fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint)
-    size = jax.tree_util.tree_leaves(params)[0].shape[0]
-    return jax.vmap(fn)(_devices.spread(params, size))
+    return _devices.map_variants(fn, params)

@@ -106,28 +106,50 @@ import jax
 import numpy as np
 jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
 import jaxlos
-assert jax.device_count() == 2, jax.devices()
-case, out = sys.argv[1], sys.argv[4]
+from jaxlos import _devices
+case, out, devices = sys.argv[1], sys.argv[4], int(sys.argv[5])
+assert jax.device_count() == devices, jax.devices()
+if sys.argv[6] != "none":
+    assert _devices.loops_are_one_kernel()
+    _devices.CHUNK_PER_DEVICE = int(sys.argv[6])
 variants, short = json.loads(sys.argv[2]), json.loads(sys.argv[3])
 arrays = {k: np.asarray(v) for k, v in variants.items()}
 params = jaxlos.params_from_dict(jaxlos.merge(jaxlos.read_toml(case), {**short, **arrays}), case)
-batched = jaxlos.batch(params, len(variants["sim.seed"]), jaxlos.load_config(case, short))
+size = len(variants["sim.seed"])
+assert _devices.chunk_size(size) == (size if sys.argv[6] == "none" else devices * int(sys.argv[6]))
+batched = jaxlos.batch(params, size, jaxlos.load_config(case, short))
 result = jaxlos.simulate_batch(batched)
 m = result.metrics["pitch"]
-assert len(m["rms_error_deg_s"].sharding.device_set) == 2, m["rms_error_deg_s"].sharding
+assert len(m["rms_error_deg_s"].sharding.device_set) == devices, m["rms_error_deg_s"].sharding
 np.savez(out, **{k: np.asarray(v) for k, v in m.items()})
 """
 
 
 @pytest.mark.slow
-def test_batch_spread_over_two_devices_equals_one(batch_run, x64, tmp_path):
-    """With two jax devices `simulate_batch` splits the variants over them (in a
-    subprocess with two forced host devices); the metrics are those of one device,
-    the diverged variant included."""
+@pytest.mark.parametrize(
+    "devices, chunk_per_device",
+    [(2, "none"), (2, "1"), (1, "3")],
+    ids=["two-devices", "two-devices-in-passes-of-2", "passes-of-3-padded"],
+)
+def test_batch_spread_and_chunked_equals_one_pass(
+    batch_run, x64, tmp_path, devices, chunk_per_device
+):
+    """`simulate_batch` splits the variants over the jax devices and, where each loop is
+    compiled as one kernel (the command's XLA setting), runs them in passes of
+    `_devices.CHUNK_PER_DEVICE` per device, padding the last pass (in a subprocess with
+    forced host devices and a small chunk): the metrics are those of one pass on one
+    device, the diverged variant included."""
     out = tmp_path / "spread.npz"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    args = [str(CASE2), json.dumps(VARIANTS), json.dumps(SHORT), str(out)]
-    subprocess.run([sys.executable, "-c", SPREAD, *args], env=env, check=True, timeout=600)
+    flags = [f"--xla_force_host_platform_device_count={devices}"]
+    if chunk_per_device != "none":
+        flags.append(
+            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+        )
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags))
+    args = [str(CASE2), json.dumps(VARIANTS), json.dumps(SHORT), str(out), str(devices)]
+    subprocess.run(
+        [sys.executable, "-c", SPREAD, *args, chunk_per_device], env=env, check=True, timeout=600
+    )
     spread = np.load(out)
     mine = jax.device_get(batch_run[1].metrics)["pitch"]
     assert sorted(spread.files) == sorted(mine)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import spread
+from jaxlos import map_variants
 
 from ._objective import objective_and_cotangent, objective_batch
 from ._rollout import rollout
@@ -73,12 +73,12 @@ def _forward(theta, params, static: Static):
     B = jax.tree_util.tree_leaves(params)[0].shape[0]
     rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, d, axis=0), params)
     tangents = jnp.tile(jnp.eye(d, dtype=theta.dtype), (B, 1))
-    rep, tangents = spread((rep, tangents), B * d)
 
-    def one(p1, v):
+    def one(pair):
+        p1, v = pair
         return jax.jvp(lambda th: _terms(th, p1, static), (theta,), (v,))
 
-    values, jac = jax.vmap(one)(rep, tangents)
+    values, jac = map_variants(one, (rep, tangents))
     values = values.reshape((B, d) + values.shape[1:])[:, 0]
     jac = jac.reshape((B, d) + jac.shape[1:])
     return values, jnp.moveaxis(jac, 1, -1)
@@ -87,10 +87,8 @@ def _forward(theta, params, static: Static):
 def _reverse(theta, params, cotangent, static: Static):
     """Values ``(B, A, T)`` and ``d/dtheta sum(cotangent * values)``."""
 
-    params = spread(params, jax.tree_util.tree_leaves(params)[0].shape[0])
-
     def total(th):
-        values = jax.vmap(lambda p1: _terms(th, p1, static))(params)
+        values = map_variants(lambda p1: _terms(th, p1, static), params)
         return jnp.sum(cotangent * values), values
 
     (_, values), grad = jax.value_and_grad(total, has_aux=True)(theta)
@@ -107,8 +105,8 @@ def _population(thetas, params, static: Static):
     P = thetas.shape[0]
     B = jax.tree_util.tree_leaves(params)[0].shape[0]
     rep = jax.tree_util.tree_map(lambda x: jnp.tile(x, (P,) + (1,) * (x.ndim - 1)), params)
-    flat_thetas, rep = spread((jnp.repeat(thetas, B, axis=0), rep), P * B)
-    flat = jax.vmap(_terms, in_axes=(0, 0, None))(flat_thetas, rep, static)
+    pairs = (jnp.repeat(thetas, B, axis=0), rep)
+    flat = map_variants(lambda pair: _terms(pair[0], pair[1], static), pairs)
     return flat.reshape((P, B) + flat.shape[1:])
 
 

@@ -21,7 +21,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .. import _io
 from .._config import ConfigError
-from .._devices import variant_sharding
+from .._devices import map_variants, variant_sharding
 from .._loop import init_state, simulate
 from .._metrics import METRICS, OBSERVER_METRICS
 from ..controllers import CONTROLLERS
@@ -146,7 +146,7 @@ def _compile(example, sharding, devices, shared):
         )
         axes = jax.tree_util.tree_map(lambda s: None if s else 0, shared)
         fn = jax.jit(
-            jax.vmap(_metrics_only, in_axes=(axes,)),
+            lambda params: map_variants(_metrics_only, params, axes),
             in_shardings=(shardings,),
             out_shardings=sharding,
         )
