@@ -204,8 +204,9 @@ def pitch_acceleration(J_A, J_K, base_rate, t, q, dq, ddv1, pitch_torque):
         ``(ddv2, (omega_k, omega_a, domega_k, domega_a))``.
     """
     omega_b, domega_b = _base_motion(base_rate, t)
+    trig = (sin_cos(q[0]), sin_cos(q[1]))
     ddv2, kin = pitch_acceleration_tuples(
-        J_A, J_K, omega_b, domega_b, (q[0], q[1]), (dq[0], dq[1]), ddv1, pitch_torque
+        J_A, J_K, omega_b, domega_b, trig, (dq[0], dq[1]), ddv1, pitch_torque
     )
     return ddv2, _stack_kinematics(kin)
 
@@ -217,8 +218,9 @@ def joint_accelerations(J_A, J_K, base_rate, t, q, dq, torques):
     Returns ``(ddq, (omega_k, omega_a, domega_k, domega_a))``.
     """
     omega_b, domega_b = _base_motion(base_rate, t)
+    trig = (sin_cos(q[0]), sin_cos(q[1]))
     ddq, kin = joint_accelerations_tuples(
-        J_A, J_K, omega_b, domega_b, (q[0], q[1]), (dq[0], dq[1]), (torques[0], torques[1])
+        J_A, J_K, omega_b, domega_b, trig, (dq[0], dq[1]), (torques[0], torques[1])
     )
     return jnp.stack(ddq), _stack_kinematics(kin)
 
@@ -227,21 +229,24 @@ def joint_accelerations(J_A, J_K, base_rate, t, q, dq, torques):
 # per-axis quantities as tuples of scalars and tuples out, so that no small array is
 # stacked and sliced again inside the loop (measured: stacking the two joints' values
 # made XLA emit concatenate fusions that recomputed the whole dynamics per element).
+# The joint angles come as their ``trig = ((sin v1, cos v1), (sin v2, cos v2))``: the
+# loop computes those once per current-loop period and rotates them in the RK4 stages.
 
 
-def pitch_acceleration_tuples(J_A, J_K, omega_b, domega_b, q, dq, ddv1, pitch_torque):
-    """`pitch_acceleration` with ``omega_b, domega_b, q, dq`` as tuples; tuples out."""
-    s2c2 = sin_cos(q[1])
-    args = (omega_b, domega_b, sin_cos(q[0]), s2c2, dq)
+def pitch_acceleration_tuples(J_A, J_K, omega_b, domega_b, trig, dq, ddv1, pitch_torque):
+    """`pitch_acceleration` with ``omega_b, domega_b, dq`` as tuples, the joint angles as
+    ``trig``; tuples out."""
+    args = (omega_b, domega_b, trig[0], trig[1], dq)
     kin0 = _joint_kinematics(*args, (ddv1, jnp.zeros_like(ddv1)))
     (r0,) = _euler_rows(J_A, kin0[1], kin0[3], (1,))
     ddv2 = (pitch_torque - r0) / J_A[1, 1]  # the pitch row's coefficient of ddv2 (mass_matrix)
     return ddv2, _joint_kinematics(*args, (ddv1, ddv2))
 
 
-def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, q, dq, torques):
-    """`joint_accelerations` with every argument but the inertias as tuples; tuples out."""
-    s1c1, s2c2 = sin_cos(q[0]), sin_cos(q[1])
+def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, trig, dq, torques):
+    """`joint_accelerations` with every argument but the inertias as tuples, the joint
+    angles as ``trig``; tuples out."""
+    s1c1, s2c2 = trig
     args = (omega_b, domega_b, s1c1, s2c2, dq)
     zero = jnp.zeros_like(dq[0])
     r0 = _yaw_pitch_rows(J_A, J_K, s2c2, _joint_kinematics(*args, (zero, zero)))

@@ -83,7 +83,8 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
     Ts = sim.rate_period
     t = inputs.index * Ts
     x = _plant.unstack(state.plant)
-    _, kin = _plant.mechanics(params, t, x)
+    anchor = _plant.anchor_at(params, t, x)  # also the first current period's
+    _, kin = _plant.mechanics(params, t, x, 0.0, anchor)
 
     cmds, applied_cmds, new_axes, outs = [], [], [], []
     for k, name in enumerate(params.axes):
@@ -133,7 +134,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         )
 
     def current_period(carry, j):
-        x, stw_d, stw_q = carry
+        x, stw_d, stw_q, anchor = carry
         tj = t + j * sim.dt
         u_d, u_q, nd, nq = [], [], [], []
         for k, name in enumerate(params.axes):
@@ -147,16 +148,21 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
             )
             ud, uq = _motor.limit_voltage(m, ud, uq, sim.circular_voltage_limit)
             u_d.append(ud), u_q.append(uq), nd.append(vd), nq.append(vq)
-        f = lambda tt, xx: _plant.derivative(params, tt, xx, u_d, u_q)  # noqa: E731
-        x = _plant.rk4(f, tj, x, sim.dt, sim.substeps)
-        return (x, tuple(nd), tuple(nq)), None
+
+        def f(tau, xx):
+            return _plant.derivative(params, tj, xx, u_d, u_q, tau, anchor)
+
+        x = _plant.rk4(f, x, sim.dt, sim.substeps)
+        # The next period's anchor goes through the loop carry: computed here, inside the
+        # period that uses it, XLA would recompute it in each stage's fused loop.
+        return (x, tuple(nd), tuple(nq), _plant.anchor_at(params, tj + sim.dt, x)), None
 
     stw_d = tuple(a.stw_d for a in new_axes)
     stw_q = tuple(a.stw_q for a in new_axes)
     # Not unrolled: measured, unrolling the two current periods gained nothing and
     # doubled the compile time of the two-axis loop.
-    (x, stw_d, stw_q), _ = jax.lax.scan(
-        current_period, (x, stw_d, stw_q), jnp.arange(sim.n_current)
+    (x, stw_d, stw_q, _), _ = jax.lax.scan(
+        current_period, (x, stw_d, stw_q, anchor), jnp.arange(sim.n_current)
     )
     new_axes = tuple(AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue) for k, a in enumerate(new_axes))
     outputs = StepOutputs(time=t, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]})

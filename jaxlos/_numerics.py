@@ -104,6 +104,20 @@ def _horner(z, coefs):
     return acc
 
 
+def _kernel_sin_cos(r):
+    """``(sin r, cos r)`` for ``|r| <= pi/4``: the polynomials alone, no range reduction."""
+    z = r * r
+    if r.dtype == jnp.float64:
+        sin_r = r + r * z * _horner(z, _SIN64)
+        hz = 0.5 * z  # fdlibm's cancellation-free 1 - z/2 + ...
+        w = 1.0 - hz
+        cos_r = w + (((1.0 - w) - hz) + z * z * _horner(z, _COS64))
+    else:
+        sin_r = r + r * z * _horner(z, _SIN32)
+        cos_r = 1.0 - 0.5 * z + z * z * _horner(z, _COS32)
+    return sin_r, cos_r
+
+
 @jax.custom_jvp
 def sin_cos(x):
     """``(sin(x), cos(x))``, vectorizable (see above); exact derivatives."""
@@ -112,15 +126,7 @@ def sin_cos(x):
     r = x
     for part in _PIO2_64 if f64 else _PIO2_32:
         r = r - q * part  # |r| <= pi/4 at the end
-    z = r * r
-    if f64:
-        sin_r = r + r * z * _horner(z, _SIN64)
-        hz = 0.5 * z  # fdlibm's cancellation-free 1 - z/2 + ...
-        w = 1.0 - hz
-        cos_r = w + (((1.0 - w) - hz) + z * z * _horner(z, _COS64))
-    else:
-        sin_r = r + r * z * _horner(z, _SIN32)
-        cos_r = 1.0 - 0.5 * z + z * z * _horner(z, _COS32)
+    sin_r, cos_r = _kernel_sin_cos(r)
     n = q - 4.0 * jnp.floor(0.25 * q)  # quadrant mod 4 (exact in floating point)
     odd = (n == 1.0) | (n == 3.0)
     sin = jnp.where(odd, cos_r, sin_r)
@@ -132,6 +138,39 @@ def sin_cos(x):
 def _sin_cos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     sin, cos = sin_cos(x)
+    return (sin, cos), (cos * dx, -sin * dx)
+
+
+# --- Angles near an angle whose sine and cosine are known ------------------------------
+# The RK4 stages of one current-loop period evaluate the same angles (joint angles,
+# signal phases) at nearby points. Most of `sin_cos`' cost is its range reduction and the
+# quadrant selects, so each period reduces each angle once, at its start, and the stages
+# rotate that (sin, cos) pair by their small offset (angle addition).
+
+
+def rotate(sc, sc_delta):
+    """``(sin(a + d), cos(a + d))`` from ``sc = (sin a, cos a)``, ``sc_delta = (sin d, cos d)``."""
+    (s, c), (sd, cd) = sc, sc_delta
+    return s * cd + c * sd, c * cd - s * sd
+
+
+@jax.custom_jvp
+def sin_cos_near(x, x0, sc0):
+    """``(sin x, cos x)`` from ``sc0 = sin_cos(x0)``, for ``x`` within pi/4 of ``x0``.
+
+    The offset ``x - x0`` goes through `sin_cos`' polynomials without its range
+    reduction, then `rotate`: the same 1-2 ulp as `sin_cos` for ``|x - x0| <= pi/4``; the
+    error grows beyond that (1e-9 at pi/2). Exact derivatives, as `sin_cos`.
+    """
+    return rotate(sc0, _kernel_sin_cos(x - x0))
+
+
+@sin_cos_near.defjvp
+def _sin_cos_near_jvp(primals, tangents):
+    # sin x does not depend on the anchor x0 (whose sin_cos is sc0): only dx counts.
+    x, x0, sc0 = primals
+    dx = tangents[0]
+    sin, cos = sin_cos_near(x, x0, sc0)
     return (sin, cos), (cos * dx, -sin * dx)
 
 

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _gimbal, _motor, _signals
+from ._numerics import sin_cos, sin_cos_near
 from ._params import Params
 
 
@@ -69,46 +70,98 @@ def base_rate_fn(params: Params):
     )
 
 
-def base_motion(params: Params, t):
-    """Base rate ``(p, q, r)`` in B and its exact time derivative, as tuples."""
-    pairs = [
-        _signals.value_and_rate(sig, t) for sig in (params.base.p, params.base.q, params.base.r)
-    ]
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Anchor:
+    """A current-loop period's start as its RK4 stages use it.
+
+    The ``(sin, cos)`` of the joint angles and of every scenario sine's phase are computed
+    in full once per period, here; each stage rotates them to its own time and state
+    (`_numerics.rotate`, `_numerics.sin_cos_near`: no range reduction). Measured with the
+    command's XLA settings: Case 2 +5%, Case 1 and the 2-DOF mode +11%
+    (benchmarks/README.md).
+    """
+
+    angles: tuple  # joint angles (v1, v2); in pitch mode v1 is the prescribed yaw angle
+    trig: tuple  # their (sin, cos)
+    base: tuple  # (sin, cos) of the sine phases of the base rates p, q, r
+    loads: tuple  # ... of each driven axis' load torque
+    yaw: object  # ... of the prescribed yaw rate (pitch mode), else None
+
+
+def anchor_at(params: Params, t, x: PlantState) -> Anchor:
+    """The `Anchor` at time ``t`` and state ``x`` (`unstack` form)."""
+    base = tuple(_signals.sines_at(sig, t) for sig in (params.base.p, params.base.q, params.base.r))
+    loads = tuple(_signals.sines_at(params.axis(name).load, t) for name in params.axes)
+    if params.sim.mode == "pitch":
+        yaw = _signals.sines_at(params.yaw.prescribed_rate, t)
+        angles = (_signals.integral(params.yaw.prescribed_rate, t, 0.0, yaw), x.angle[0])
+    else:
+        yaw, angles = None, (x.angle[0], x.angle[1])
+    return Anchor(angles, tuple(sin_cos(a) for a in angles), base, loads, yaw)
+
+
+def _joint_trig(angle, anchor: Anchor, k: int):
+    """``(sin, cos)`` of joint angle ``k`` at a stage: the anchor's own, or rotated."""
+    if angle is anchor.angles[k]:
+        return anchor.trig[k]
+    return sin_cos_near(angle, anchor.angles[k], anchor.trig[k])
+
+
+def base_motion(params: Params, t, tau=0.0, sc=(None, None, None)):
+    """Base rate ``(p, q, r)`` in B and its exact time derivative at ``t + tau``, as
+    tuples (``sc``: `Anchor.base`)."""
+    signals = (params.base.p, params.base.q, params.base.r)
+    pairs = [_signals.value_and_rate(sig, t, tau, sc_) for sig, sc_ in zip(signals, sc)]
     return tuple(v for v, _ in pairs), tuple(d for _, d in pairs)
 
 
-def mechanics(params: Params, t, x: PlantState):
-    """Joint accelerations (tuple over the driven axes) and the kinematics at time ``t``;
-    ``x`` in `unstack` form."""
+def mechanics(params: Params, t, x: PlantState, tau=0.0, anchor: Anchor | None = None):
+    """Joint accelerations (tuple over the driven axes) and the kinematics at time
+    ``t + tau``; ``x`` in `unstack` form.
+
+    ``anchor``: the `Anchor` of a nearby state at time ``t`` (the current-loop period's
+    start); ``x``'s joint angles must be within pi/4 of its angles for full accuracy
+    (`_numerics.sin_cos_near`): a joint rate under 15000 rad/s over a 50 us period, far
+    beyond the rate at which a run is flagged as diverged (3000 deg/s by default).
+    ``None`` anchors at ``(t, x)`` itself (``tau`` must then be 0).
+    """
+    if anchor is None:
+        anchor = anchor_at(params, t, x)
     J_A, J_K = params.plant.J_A, params.plant.J_K
-    omega_b, domega_b = base_motion(params, t)
+    omega_b, domega_b = base_motion(params, t, tau, anchor.base)
     net = []
     for k, name in enumerate(params.axes):
         axis = params.axis(name)
         net.append(
             _motor.torque(axis.motor, x.i_q[k])
             - axis.friction * x.rate[k]
-            - _signals.value(axis.load, t)
+            - _signals.value(axis.load, t, tau, anchor.loads[k])
         )
     if params.sim.mode == "pitch":
         yaw = params.yaw.prescribed_rate
-        v1 = _signals.integral(yaw, t)
-        dv1, ddv1 = _signals.value_and_rate(yaw, t)
+        static_zero = isinstance(tau, (int, float)) and tau == 0
+        v1 = anchor.angles[0] if static_zero else _signals.integral(yaw, t, tau, anchor.yaw)
+        trig = (_joint_trig(v1, anchor, 0), _joint_trig(x.angle[0], anchor, 1))
+        dv1, ddv1 = _signals.value_and_rate(yaw, t, tau, anchor.yaw)
         ddv2, kin = _gimbal.pitch_acceleration_tuples(
-            J_A, J_K, omega_b, domega_b, (v1, x.angle[0]), (dv1, x.rate[0]), ddv1, net[0]
+            J_A, J_K, omega_b, domega_b, trig, (dv1, x.rate[0]), ddv1, net[0]
         )
         acc = (ddv2,)
     else:
+        trig = tuple(_joint_trig(x.angle[k], anchor, k) for k in range(2))
         acc, kin = _gimbal.joint_accelerations_tuples(
-            J_A, J_K, omega_b, domega_b, x.angle, x.rate, tuple(net)
+            J_A, J_K, omega_b, domega_b, trig, x.rate, tuple(net)
         )
     return acc, Kinematics(*kin)
 
 
-def derivative(params: Params, t, x: PlantState, u_d, u_q) -> PlantState:
-    """Time derivative of the plant state (`unstack` form) with dq voltages ``u_d, u_q``
-    (tuples over the axes) held."""
-    acc, _ = mechanics(params, t, x)
+def derivative(
+    params: Params, t, x: PlantState, u_d, u_q, tau=0.0, anchor: Anchor | None = None
+) -> PlantState:
+    """Time derivative of the plant state (`unstack` form) at ``t + tau`` with dq voltages
+    ``u_d, u_q`` (tuples over the axes) held; ``anchor`` as in `mechanics`."""
+    acc, _ = mechanics(params, t, x, tau, anchor)
     did, diq = [], []
     for k, name in enumerate(params.axes):
         a, b = _motor.current_derivatives(
@@ -119,12 +172,13 @@ def derivative(params: Params, t, x: PlantState, u_d, u_q) -> PlantState:
     return PlantState(x.rate, acc, tuple(did), tuple(diq))
 
 
-def rk4(f, t, x, h, substeps: int = 1):
-    """Classic RK4 over ``h`` in ``substeps`` equal steps (pytree state)."""
+def rk4(f, x, h, substeps: int = 1):
+    """Classic RK4 over ``h`` in ``substeps`` equal steps (pytree state); ``f(tau, x)`` is
+    the derivative at the offset ``tau`` from the start (a static multiple of ``h``)."""
     add = lambda a, b, c: jax.tree_util.tree_map(lambda u, v: u + c * v, a, b)  # noqa: E731
     h = h / substeps
     for n in range(substeps):
-        tn = t + n * h
+        tn = n * h if n else 0.0  # a Python 0 lets the first stage skip every rotation
         k1 = f(tn, x)
         k2 = f(tn + 0.5 * h, add(x, k1, 0.5 * h))
         k3 = f(tn + 0.5 * h, add(x, k2, 0.5 * h))

@@ -4,6 +4,12 @@ A `Signal` is a pytree of arrays, so amplitudes, start times and frequencies can
 vmapped over and differentiated. Time derivatives are taken with ``jax.jvp``; the
 integral from 0 is closed-form (the prescribed yaw angle needs it). Sines go through the
 vectorizable `_numerics.sin_cos`.
+
+Every function takes the time as ``t + tau`` and optionally ``sc``, the sines' phases'
+``(sin, cos)`` at ``t`` (`sines_at`): the RK4 stages of a current-loop period share ``t``
+(the period's start) and ``sc``, and rotate ``sc`` by the phase advance over their
+offset ``tau``, whose sine and cosine depend on no time (XLA computes them once,
+outside the loop).
 """
 
 from dataclasses import dataclass
@@ -12,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import sin_cos
+from ._numerics import rotate, sin_cos
 
 
 @jax.tree_util.register_dataclass
@@ -43,34 +49,53 @@ def _ramp(sig, t):
     return jnp.clip((t - sig.step_t0) / sig.step_rise, 0.0, 1.0)
 
 
-def value(sig: Signal, t):
-    """Signal value at time ``t``."""
-    s = _ramp(sig, t)
+def sines_at(sig: Signal, t):
+    """``(sin, cos)`` of every sine's phase ``2 pi f t + phase`` at ``t``."""
+    return sin_cos(2 * jnp.pi * sig.sine_freq * t + sig.sine_phase)
+
+
+def _sines(sig, t, tau, sc):
+    """``(sin, cos)`` of every sine's phase at ``t + tau`` (``sc``: those at ``t``)."""
+    if sc is None:
+        sc = sines_at(sig, t)
+    if isinstance(tau, (int, float)) and tau == 0:
+        return sc
+    return rotate(sc, sin_cos(2 * jnp.pi * sig.sine_freq * tau))
+
+
+def value(sig: Signal, t, tau=0.0, sc=None):
+    """Signal value at time ``t + tau``."""
+    s = _ramp(sig, t + tau)
     steps = jnp.sum(sig.step_amp * s * s * (3.0 - 2.0 * s), axis=-1)
-    sines = jnp.sum(
-        sig.sine_amp * sin_cos(2 * jnp.pi * sig.sine_freq * t + sig.sine_phase)[0], axis=-1
-    )
+    sines = jnp.sum(sig.sine_amp * _sines(sig, t, tau, sc)[0], axis=-1)
     return sig.const + steps + sines
 
 
-def integral(sig: Signal, t):
-    """Integral of the signal from 0 to ``t`` (t >= 0; steps assumed to start at t0 >= 0)."""
-    s = _ramp(sig, t)
+def integral(sig: Signal, t, tau=0.0, sc=None):
+    """Integral of the signal from 0 to ``t + tau`` (``t + tau >= 0``; steps assumed to start
+    at t0 >= 0)."""
+    end = t + tau
+    s = _ramp(sig, end)
     # int_0^s (3u^2 - 2u^3) du = s^3 - s^4 / 2, reaching 1/2 at s = 1.
     steps = sig.step_amp * (
-        sig.step_rise * s**3 * (1.0 - 0.5 * s) + jnp.maximum(t - sig.step_t0 - sig.step_rise, 0.0)
+        sig.step_rise * s**3 * (1.0 - 0.5 * s) + jnp.maximum(end - sig.step_t0 - sig.step_rise, 0.0)
     )
     w = 2 * jnp.pi * sig.sine_freq
     safe_w = jnp.where(w > 0, w, 1.0)
     sin_phase, cos_phase = sin_cos(sig.sine_phase)
     sine_int = jnp.where(
         w > 0,
-        sig.sine_amp * (cos_phase - sin_cos(w * t + sig.sine_phase)[1]) / safe_w,
-        sig.sine_amp * sin_phase * t,
+        sig.sine_amp * (cos_phase - _sines(sig, t, tau, sc)[1]) / safe_w,
+        sig.sine_amp * sin_phase * end,
     )
-    return sig.const * t + jnp.sum(steps, axis=-1) + jnp.sum(sine_int, axis=-1)
+    return sig.const * end + jnp.sum(steps, axis=-1) + jnp.sum(sine_int, axis=-1)
 
 
-def value_and_rate(sig: Signal, t):
-    """Signal value and its exact time derivative at ``t`` (by forward-mode autodiff)."""
-    return jax.jvp(lambda tt: value(sig, tt), (t,), (jnp.ones_like(t),))
+def value_and_rate(sig: Signal, t, tau=0.0, sc=None):
+    """Signal value and its exact time derivative at ``t + tau`` (by forward-mode autodiff)."""
+    one = jnp.ones_like(t)
+    if sc is None:
+        return jax.jvp(lambda tt: value(sig, tt, tau), (t,), (one,))
+    w = 2 * jnp.pi * sig.sine_freq
+    dsc = (w * sc[1], -w * sc[0])  # d/dt of (sin, cos) of the phases at t
+    return jax.jvp(lambda tt, s: value(sig, tt, tau, s), (t, sc), (one, dsc))

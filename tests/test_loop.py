@@ -138,7 +138,7 @@ def test_batch_spread_and_chunked_equals_one_pass(
     compiled as one kernel (the command's XLA setting), runs them in passes of
     `_devices.CHUNK_PER_DEVICE` per device, padding the last pass (in a subprocess with
     forced host devices and a small chunk): the metrics are those of one pass on one
-    device, the diverged variant included."""
+    device, and the diverged variant is flagged there too."""
     out = tmp_path / "spread.npz"
     flags = [f"--xla_force_host_platform_device_count={devices}"]
     if chunk_per_device != "none":
@@ -153,9 +153,13 @@ def test_batch_spread_and_chunked_equals_one_pass(
     spread = np.load(out)
     mine = jax.device_get(batch_run[1].metrics)["pitch"]
     assert sorted(spread.files) == sorted(mine)
+    np.testing.assert_array_equal(np.asarray(spread["diverged"], bool), DIVERGED)
+    # A diverged variant's other metrics depend on the sample where its state overflowed,
+    # which the rounding of a pass's vectorized or scalar code can move by one.
+    kept = ~np.asarray(DIVERGED)
     for name, value in mine.items():
         np.testing.assert_allclose(
-            spread[name], np.asarray(value), **_tol(x64), equal_nan=True, err_msg=name
+            spread[name][kept], np.asarray(value)[kept], **_tol(x64), err_msg=name
         )
 
 

@@ -4,7 +4,9 @@
   ``jnp.cbrt`` (libm), values and derivatives;
 - the hand-differentiated gimbal kinematics and the closed-form mass matrix against the
   autodiff forms (``jax.jvp`` of eq. 1, ``jax.jacfwd`` of the rows);
-- the block-wise gyro noise against one draw per sample.
+- the block-wise gyro noise against one draw per sample;
+- the RK4 stages' sin/cos rotated from the current-loop period's start (`_plant.Anchor`,
+  `_numerics.sin_cos_near`, signals at ``t + tau``) against evaluating each stage anew.
 """
 
 from pathlib import Path
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos import _gimbal, _loop, _numerics
+from jaxlos import _gimbal, _loop, _numerics, _plant, _signals
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -73,6 +75,79 @@ def test_signed_powers_match_their_definition():
     for a in (0.5, 2.0 / 3.0):
         want = np.sign(np.asarray(x, np.float64)) * np.abs(np.asarray(x, np.float64)) ** a
         np.testing.assert_allclose(_numerics.spow(x, a), want, rtol=4 * np.finfo(dtype).eps)
+
+
+def test_sin_cos_near_matches_libm_within_a_quarter_turn():
+    dtype = _dtype()
+    rng = np.random.default_rng(4)
+    x0 = rng.uniform(-1e3, 1e3, 20000).astype(dtype)
+    x = (x0 + rng.uniform(-np.pi / 4, np.pi / 4, 20000)).astype(dtype)
+    s, c = jax.jit(_numerics.sin_cos_near)(x, x0, _numerics.sin_cos(x0))
+    # |sin| and |cos| <= 1: the rotation's rounding is absolute, a few eps
+    eps = np.finfo(dtype).eps
+    np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), rtol=0, atol=4 * eps)
+    np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), rtol=0, atol=4 * eps)
+    # exact derivatives: d/dx only (the anchor's sin/cos follow its angle)
+    x0, x = jnp.asarray(0.3, dtype), jnp.asarray(0.5, dtype)
+
+    def f(a, a0):
+        return _numerics.sin_cos_near(a, a0, _numerics.sin_cos(a0))[0]
+
+    np.testing.assert_allclose(jax.grad(f, argnums=(0, 1))(x, x0), [np.cos(0.5), 0.0], atol=1e-6)
+
+
+def _signal(dtype):
+    arr = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return _signals.Signal(
+        const=arr(0.2), step_amp=arr([1.5]), step_t0=arr([0.01]), step_rise=arr([0.004]),
+        sine_amp=arr([0.7, -0.3]), sine_freq=arr([3.0, 450.0]), sine_phase=arr([0.4, -1.0]),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("tau", [0.0, 2.5e-5, 5e-5, 1e-4])
+def test_signals_at_an_offset_equal_signals_at_that_time(tau, x64):
+    """value, rate and integral at ``t + tau``, with the sines reduced at ``t`` (given or
+    not), equal those evaluated at ``t + tau`` directly; also across a step's ramp."""
+    dtype = _dtype()
+    sig = _signal(dtype)
+    tol = dict(rtol=1e-12, atol=1e-12) if x64 else dict(rtol=2e-5, atol=2e-5)
+    for t in (0.0093, 0.0121, 0.31):
+        t_ = jnp.asarray(t, dtype)
+        end = jnp.asarray(t + tau, dtype)
+        sc = _signals.sines_at(sig, t_)
+        for given in (None, sc):
+            v, r = _signals.value_and_rate(sig, t_, tau, given)
+            v_ref, r_ref = _signals.value_and_rate(sig, end)
+            np.testing.assert_allclose([v, r / 1e3], [v_ref, r_ref / 1e3], **tol)
+            np.testing.assert_allclose(
+                _signals.integral(sig, t_, tau, given), _signals.integral(sig, end), **tol
+            )
+
+
+@pytest.mark.parametrize("mode", ["pitch", "two_axis"])
+def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
+    """The stage form (joint angles and sines rotated from an `Anchor` at the period start)
+    gives the accelerations and kinematics of evaluating the stage's time and state from
+    scratch: Case 1 (base sines, prescribed yaw ramp) with a 450 Hz load sine, a state
+    moved by up to half a quarter turn from the anchor's."""
+    dtype = _dtype()
+    over = {"sim.mode": mode, "pitch.load_torque": {"sines": [{"amp": 0.3, "freq_hz": 450.0}]}}
+    params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case1.toml", over), dtype)
+    n = len(params.axes)
+    rng = np.random.default_rng(5)
+    vec = lambda scale: tuple(jnp.asarray(rng.normal() * scale, dtype) for _ in range(n))  # noqa: E731
+    x0 = _plant.PlantState(vec(2.0), vec(3.0), vec(0.5), vec(2.0))
+    moved = tuple(a + jnp.asarray(rng.uniform(-0.39, 0.39), dtype) for a in x0.angle)
+    x = _plant.PlantState(moved, vec(3.0), vec(0.5), vec(2.0))
+    t = jnp.asarray(1.004, dtype)  # on the yaw ramp
+    anchor = _plant.anchor_at(params, t, x0)
+    tol = dict(rtol=1e-12, atol=1e-10) if x64 else dict(rtol=1e-4, atol=1e-4)
+    for tau in (2.5e-5, 5e-5):
+        acc, kin = _plant.mechanics(params, t, x, tau, anchor)
+        acc_ref, kin_ref = _plant.mechanics(params, jnp.asarray(1.004 + tau, dtype), x)
+        np.testing.assert_allclose(acc, acc_ref, **tol)
+        for name in ("omega_k", "omega_a", "domega_k", "domega_a"):
+            np.testing.assert_allclose(getattr(kin, name), getattr(kin_ref, name), **tol)
 
 
 def _random_problem(seed):
