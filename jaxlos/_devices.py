@@ -42,6 +42,10 @@ def spread(tree, size: int):
 # 4096 variants 2.3e7 -> 2.7e7 variant-steps/s. With XLA's defaults every fused loop is
 # a separately launched kernel and chunks that small are 2x slower, so none are used.
 CHUNK_PER_DEVICE = 128
+# Passes cost compile time (the tuner's kernels, a few hundred variants each: 26 -> 31 s
+# for `jaxlos tune`, for 0.6 s less run time), so a batch is split only into this many
+# passes or more.
+MIN_PASSES = 4
 
 
 def loops_are_one_kernel() -> bool:
@@ -54,11 +58,16 @@ def loops_are_one_kernel() -> bool:
 
 
 def chunk_size(size: int) -> int:
-    """Variants per pass of the loop for a batch of ``size`` (``size``: one pass)."""
-    target = CHUNK_PER_DEVICE * jax.device_count()
-    if not loops_are_one_kernel() or size <= target:
+    """Variants per pass of the loop for a batch of ``size`` (``size``: one pass): as few
+    passes as keep each at most `CHUNK_PER_DEVICE` per device, of equal size rounded up
+    to a multiple of the device count (so at most a few padded variants)."""
+    n_dev = jax.device_count()
+    target = CHUNK_PER_DEVICE * n_dev
+    if not loops_are_one_kernel() or size < MIN_PASSES * target:
         return size
-    return target
+    passes = -(-size // target)
+    per_pass = -(-size // passes)
+    return -(-per_pass // n_dev) * n_dev
 
 
 def map_variants(fn, tree, in_axes=0):

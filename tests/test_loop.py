@@ -111,12 +111,12 @@ case, out, devices = sys.argv[1], sys.argv[4], int(sys.argv[5])
 assert jax.device_count() == devices, jax.devices()
 if sys.argv[6] != "none":
     assert _devices.loops_are_one_kernel()
-    _devices.CHUNK_PER_DEVICE = int(sys.argv[6])
+    _devices.CHUNK_PER_DEVICE, _devices.MIN_PASSES = int(sys.argv[6]), 1
 variants, short = json.loads(sys.argv[2]), json.loads(sys.argv[3])
 arrays = {k: np.asarray(v) for k, v in variants.items()}
 params = jaxlos.params_from_dict(jaxlos.merge(jaxlos.read_toml(case), {**short, **arrays}), case)
 size = len(variants["sim.seed"])
-assert _devices.chunk_size(size) == (size if sys.argv[6] == "none" else devices * int(sys.argv[6]))
+assert _devices.chunk_size(size) == int(sys.argv[7]), _devices.chunk_size(size)
 batched = jaxlos.batch(params, size, jaxlos.load_config(case, short))
 result = jaxlos.simulate_batch(batched)
 m = result.metrics["pitch"]
@@ -127,12 +127,12 @@ np.savez(out, **{k: np.asarray(v) for k, v in m.items()})
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "devices, chunk_per_device",
-    [(2, "none"), (2, "1"), (1, "3")],
-    ids=["two-devices", "two-devices-in-passes-of-2", "passes-of-3-padded"],
+    "devices, chunk_per_device, chunk",
+    [(2, "none", 4), (2, "1", 2), (3, "1", 3)],
+    ids=["two-devices", "two-devices-in-passes-of-2", "three-devices-padded-passes-of-3"],
 )
 def test_batch_spread_and_chunked_equals_one_pass(
-    batch_run, x64, tmp_path, devices, chunk_per_device
+    batch_run, x64, tmp_path, devices, chunk_per_device, chunk
 ):
     """`simulate_batch` splits the variants over the jax devices and, where each loop is
     compiled as one kernel (the command's XLA setting), runs them in passes of
@@ -148,7 +148,10 @@ def test_batch_spread_and_chunked_equals_one_pass(
     env = dict(os.environ, XLA_FLAGS=" ".join(flags))
     args = [str(CASE2), json.dumps(VARIANTS), json.dumps(SHORT), str(out), str(devices)]
     subprocess.run(
-        [sys.executable, "-c", SPREAD, *args, chunk_per_device], env=env, check=True, timeout=600
+        [sys.executable, "-c", SPREAD, *args, chunk_per_device, str(chunk)],
+        env=env,
+        check=True,
+        timeout=600,
     )
     spread = np.load(out)
     mine = jax.device_get(batch_run[1].metrics)["pitch"]
