@@ -166,6 +166,30 @@ def test_batch_spread_and_chunked_equals_one_pass(
         )
 
 
+def test_pass_sizes(monkeypatch):
+    """Passes only where loops are one kernel and the batch fills `MIN_PASSES` of them;
+    then as few equal passes as fit `CHUNK_PER_DEVICE` per device, each a multiple of
+    the device count (padding under one variant per pass and device)."""
+    from jaxlos import _devices
+
+    monkeypatch.setattr(_devices, "CHUNK_PER_DEVICE", 128)
+    monkeypatch.setattr(_devices, "MIN_PASSES", 4)
+    monkeypatch.setattr(_devices, "loops_are_one_kernel", lambda: False)
+    assert _devices.chunk_size(100_000) == 100_000
+    monkeypatch.setattr(_devices, "loops_are_one_kernel", lambda: True)
+    n_dev = jax.device_count()
+    for size in (1, 511 * n_dev, 512 * n_dev, 1000 * n_dev, 1025 * n_dev + 1, 100_000):
+        chunk = _devices.chunk_size(size)
+        if size < 4 * 128 * n_dev:
+            assert chunk == size
+            continue
+        passes = -(-size // chunk)
+        assert chunk % n_dev == 0 and chunk <= 128 * n_dev
+        assert passes == -(-size // (128 * n_dev))  # as few passes as fit
+        assert passes * chunk - size < passes * n_dev  # padding
+    assert _devices.chunk_size(1000 * n_dev) == 125 * n_dev
+
+
 def test_batch_does_not_recompile_for_new_values(batch_run, compile_log):
     batched, _, _ = batch_run
     other = jaxlos.with_values(
