@@ -253,8 +253,10 @@ def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, trig, dq, torques):
     m = _mass_matrix(J_A, J_K, s2c2)
     rhs = (torques[0] - r0[0], torques[1] - r0[1])
     det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    ddq = (
-        (m[1, 1] * rhs[0] - m[0, 1] * rhs[1]) / det,
-        (m[0, 0] * rhs[1] - m[1, 0] * rhs[0]) / det,
-    )
+    ddv1 = (m[1, 1] * rhs[0] - m[0, 1] * rhs[1]) / det
+    # The pitch row solved for ddv2 given ddv1 (m[1, 1] = J_A[y, y] > 0), not Cramer's
+    # second line: XLA's CPU backend makes one fused loop per output, and this way the
+    # loop for ddv2 needs only the pitch row, not the yaw row again (measured: see
+    # benchmarks/README.md).
+    ddq = (ddv1, (rhs[1] - m[1, 0] * ddv1) / m[1, 1])
     return ddq, _joint_kinematics(*args, ddq)
