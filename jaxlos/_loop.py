@@ -154,7 +154,9 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
 
         x = _plant.rk4(f, x, sim.dt, sim.substeps)
         # The next period's anchor goes through the loop carry: computed here, inside the
-        # period that uses it, XLA would recompute it in each stage's fused loop.
+        # period that uses it, XLA would recompute it in each stage's fused loop. The last
+        # period's goes unused (carrying it into the next rate step measured +2-4%, not
+        # worth a second, hidden copy of the state).
         return (x, tuple(nd), tuple(nq), _plant.anchor_at(params, tj + sim.dt, x)), None
 
     stw_d = tuple(a.stw_d for a in new_axes)

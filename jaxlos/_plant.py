@@ -63,13 +63,6 @@ def stack(x: PlantState) -> PlantState:
     return PlantState(*(jnp.stack(f) for f in (x.angle, x.rate, x.i_d, x.i_q)))
 
 
-def base_rate_fn(params: Params):
-    base = params.base
-    return lambda t: jnp.stack(
-        [_signals.value(base.p, t), _signals.value(base.q, t), _signals.value(base.r, t)]
-    )
-
-
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Anchor:

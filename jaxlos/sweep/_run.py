@@ -196,9 +196,11 @@ def metric_names(axes, controllers) -> list:
     return [f"{a}.{m}" for a in axes for m in names]
 
 
-def run_chunk(compiled, params, chunk: Chunk, dtype, sharding, shared) -> dict:
-    """Metrics of one chunk: ``axis.metric`` -> array of ``hi - lo`` values."""
-    host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype, shared)
+def run_chunk(compiled, params, chunk: Chunk, dtype, sharding, shared, host=None) -> dict:
+    """Metrics of one chunk: ``axis.metric`` -> array of ``hi - lo`` values (``host``: the
+    chunk's arrays, if already built)."""
+    if host is None:
+        host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype, shared)
     out = compiled(_to_devices(host, sharding, shared))
     n = chunk.hi - chunk.lo
     return {f"{a}.{m}": _fetch(v)[:n] for a, metrics in out.items() for m, v in metrics.items()}
@@ -230,7 +232,7 @@ def run_batch(
     for chunk in _progress(chunks, progress, "batch"):
         host = _chunk_host(params, chunk.lo, chunk.hi, chunk.size, dtype, shared)
         compiled = _compile(host, sharding, devices, shared)
-        for k, v in run_chunk(compiled, params, chunk, dtype, sharding, shared).items():
+        for k, v in run_chunk(compiled, params, chunk, dtype, sharding, shared, host).items():
             out.setdefault(k, []).append(v)
     return {k: np.concatenate(v) for k, v in out.items()}
 
