@@ -180,17 +180,19 @@ def mass_matrix(J_A, J_K, v2):
     with ``t = J_A [-s2, 0, c2]``, summed in the order ``jax.jacfwd`` of the rows takes
     (so the two agree to the last bit).
     """
-    return _mass_matrix(J_A, J_K, sin_cos(v2))
+    return jnp.stack([jnp.stack(row) for row in _mass_matrix(J_A, J_K, sin_cos(v2))])
 
 
 def _mass_matrix(J_A, J_K, s2c2):
+    """`mass_matrix` as nested tuples (rows): a stacked ``M`` inside the loop made XLA
+    write each row as a concatenate in every RK4 stage."""
     s2, c2 = s2c2
     t_x = J_A[0, 0] * -s2 + J_A[0, 2] * c2
     t_y = J_A[1, 0] * -s2 + J_A[1, 2] * c2
     t_z = J_A[2, 0] * -s2 + J_A[2, 2] * c2
     m_yaw_yaw = J_K[2, 2] + c2 * t_z - s2 * t_x
     m_yaw_pitch = c2 * J_A[2, 1] - s2 * J_A[0, 1]
-    return jnp.stack([jnp.stack([m_yaw_yaw, m_yaw_pitch]), jnp.stack([t_y, J_A[1, 1]])])
+    return (m_yaw_yaw, m_yaw_pitch), (t_y, J_A[1, 1])
 
 
 def pitch_acceleration(J_A, J_K, base_rate, t, q, dq, ddv1, pitch_torque):
@@ -252,11 +254,11 @@ def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, trig, dq, torques):
     r0 = _yaw_pitch_rows(J_A, J_K, s2c2, _joint_kinematics(*args, (zero, zero)))
     m = _mass_matrix(J_A, J_K, s2c2)
     rhs = (torques[0] - r0[0], torques[1] - r0[1])
-    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    ddv1 = (m[1, 1] * rhs[0] - m[0, 1] * rhs[1]) / det
+    det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
+    ddv1 = (m[1][1] * rhs[0] - m[0][1] * rhs[1]) / det
     # The pitch row solved for ddv2 given ddv1 (m[1, 1] = J_A[y, y] > 0), not Cramer's
     # second line: XLA's CPU backend makes one fused loop per output, and this way the
     # loop for ddv2 needs only the pitch row, not the yaw row again (measured: see
     # benchmarks/README.md).
-    ddq = (ddv1, (rhs[1] - m[1, 0] * ddv1) / m[1, 1])
+    ddq = (ddv1, (rhs[1] - m[1][0] * ddv1) / m[1][1])
     return ddq, _joint_kinematics(*args, ddq)
