@@ -157,7 +157,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         # period that uses it, XLA would recompute it in each stage's fused loop. The last
         # period's goes unused (carrying it into the next rate step measured +2-4%, not
         # worth a second, hidden copy of the state).
-        return (x, tuple(nd), tuple(nq), _plant.anchor_at(params, tj + sim.dt, x)), None
+        return (x, tuple(nd), tuple(nq), _plant.anchor_after(params, tj, anchor, sim.dt, x)), None
 
     stw_d = tuple(a.stw_d for a in new_axes)
     stw_q = tuple(a.stw_q for a in new_axes)

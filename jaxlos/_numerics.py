@@ -144,8 +144,28 @@ def _sin_cos_jvp(primals, tangents):
 # --- Angles near an angle whose sine and cosine are known ------------------------------
 # The RK4 stages of one current-loop period evaluate the same angles (joint angles,
 # signal phases) at nearby points. Most of `sin_cos`' cost is its range reduction and the
-# quadrant selects, so each period reduces each angle once, at its start, and the stages
-# rotate that (sin, cos) pair by their small offset (angle addition).
+# quadrant selects, so each rate sample reduces each angle once and the current-loop
+# periods and their stages rotate that (sin, cos) pair by their small offset (angle
+# addition). The offsets are tiny (a joint rate times a fraction of a 50 us period), so
+# a short Taylor series gives the offset's sin and cos to rounding (`_small_sin_cos`).
+
+SMALL_ANGLE = 1.0 / 16.0  # |offset| (rad) up to which `sin_cos_near` is exact to rounding
+# Taylor coefficients of (sin d - d) / d^3 and (cos d - 1 + d^2/2) / d^4 in z = d^2. At
+# |d| = 1/16 the first omitted terms are d^9/9! = 4e-17 and d^10/10! = 3e-19 (float64),
+# d^5/5! = 8e-9 and d^6/6! = 8e-11 (float32): below half an ulp of the rotated result.
+_SMALL_SIN64 = (-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0)
+_SMALL_COS64 = (1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0)
+_SMALL_SIN32 = (-1.0 / 6.0,)
+_SMALL_COS32 = (1.0 / 24.0,)
+
+
+def _small_sin_cos(d):
+    """``(sin d, cos d - 1)`` for ``|d| <= SMALL_ANGLE``, from their Taylor series."""
+    z = d * d
+    f64 = d.dtype == jnp.float64
+    sin_d = d + d * z * _horner(z, _SMALL_SIN64 if f64 else _SMALL_SIN32)
+    cos_m1 = z * (z * _horner(z, _SMALL_COS64 if f64 else _SMALL_COS32) - 0.5)
+    return sin_d, cos_m1
 
 
 def rotate(sc, sc_delta):
@@ -156,13 +176,17 @@ def rotate(sc, sc_delta):
 
 @jax.custom_jvp
 def sin_cos_near(x, x0, sc0):
-    """``(sin x, cos x)`` from ``sc0 = sin_cos(x0)``, for ``x`` within pi/4 of ``x0``.
+    """``(sin x, cos x)`` from ``sc0 = sin_cos(x0)``, for ``x`` within `SMALL_ANGLE` of ``x0``.
 
-    The offset ``x - x0`` goes through `sin_cos`' polynomials without its range
-    reduction, then `rotate`: the same 1-2 ulp as `sin_cos` for ``|x - x0| <= pi/4``; the
-    error grows beyond that (1e-9 at pi/2). Exact derivatives, as `sin_cos`.
+    The offset ``d = x - x0`` goes through a short Taylor series, then angle addition
+    (``sin x = s0 + (c0 sin d + s0 (cos d - 1))``, which keeps the small correction
+    apart): 1-2 ulp for ``|d| <= 1/16``. Beyond that the error grows as ``d^9 / 9!``
+    (float64: 1e-11 at 1/4 rad, 5e-9 at 1/2). The loop's offsets are a joint rate times
+    at most one current-loop period: 1/16 rad is 3600 deg/s over a 300 us period, past
+    the rate at which a run is flagged as diverged. Exact derivatives, as `sin_cos`.
     """
-    return rotate(sc0, _kernel_sin_cos(x - x0))
+    (s0, c0), (sd, cm1) = sc0, _small_sin_cos(x - x0)
+    return s0 + (c0 * sd + s0 * cm1), c0 + (c0 * cm1 - s0 * sd)
 
 
 @sin_cos_near.defjvp

@@ -69,10 +69,12 @@ class Anchor:
     """A current-loop period's start as its RK4 stages use it.
 
     The ``(sin, cos)`` of the joint angles and of every scenario sine's phase are computed
-    in full once per period, here; each stage rotates them to its own time and state
+    in full at each rate sample (`anchor_at`) and rotated from one current-loop period to
+    the next (`anchor_after`); each RK4 stage rotates them to its own time and state
     (`_numerics.rotate`, `_numerics.sin_cos_near`: no range reduction). Measured with the
-    command's XLA settings: Case 2 +5%, Case 1 and the 2-DOF mode +11%
-    (benchmarks/README.md).
+    command's XLA settings, Case 2 / Case 1 / the 2-DOF mode: rotating in the stages
+    +5% / +11% / +11%; rotating between periods, with a short series for the joint
+    angles' small offsets, +14% / +19% / +9% more (benchmarks/README.md).
     """
 
     angles: tuple  # joint angles (v1, v2); in pitch mode v1 is the prescribed yaw angle
@@ -92,6 +94,31 @@ def anchor_at(params: Params, t, x: PlantState) -> Anchor:
     else:
         yaw, angles = None, (x.angle[0], x.angle[1])
     return Anchor(angles, tuple(sin_cos(a) for a in angles), base, loads, yaw)
+
+
+def anchor_after(params: Params, t, anchor: Anchor, dt, x: PlantState) -> Anchor:
+    """The `Anchor` at ``t + dt`` and state ``x`` from ``anchor``, the one at ``t``: the
+    sines' ``(sin, cos)`` rotated by their phase advance over ``dt`` (a constant per
+    variant, which XLA computes once, outside the loop), the joint angles' by their
+    change (`_numerics.sin_cos_near`). Equal to `anchor_at` to a few ulp, for a fraction
+    of its cost (no range reduction; `anchor_at`'s ``sin`` and ``cos`` are each a fused
+    loop that evaluates both polynomials). The loop re-anchors with `anchor_at` at every
+    rate sample, so the rounding does not build up over a run."""
+    base = tuple(
+        _signals.sines_at(sig, t, dt, sc)
+        for sig, sc in zip((params.base.p, params.base.q, params.base.r), anchor.base)
+    )
+    loads = tuple(
+        _signals.sines_at(params.axis(name).load, t, dt, sc)
+        for name, sc in zip(params.axes, anchor.loads)
+    )
+    if params.sim.mode == "pitch":
+        yaw = _signals.sines_at(params.yaw.prescribed_rate, t, dt, anchor.yaw)
+        angles = (_signals.integral(params.yaw.prescribed_rate, t, dt, anchor.yaw), x.angle[0])
+    else:
+        yaw, angles = None, (x.angle[0], x.angle[1])
+    trig = tuple(sin_cos_near(a, a0, sc0) for a, a0, sc0 in zip(angles, anchor.angles, anchor.trig))
+    return Anchor(angles, trig, base, loads, yaw)
 
 
 def _joint_trig(angle, anchor: Anchor, k: int):
@@ -114,8 +141,8 @@ def mechanics(params: Params, t, x: PlantState, tau=0.0, anchor: Anchor | None =
     ``t + tau``; ``x`` in `unstack` form.
 
     ``anchor``: the `Anchor` of a nearby state at time ``t`` (the current-loop period's
-    start); ``x``'s joint angles must be within pi/4 of its angles for full accuracy
-    (`_numerics.sin_cos_near`): a joint rate under 15000 rad/s over a 50 us period, far
+    start); ``x``'s joint angles must be within 1/16 rad of its angles for full accuracy
+    (`_numerics.sin_cos_near`): a joint rate under 1250 rad/s over a 50 us period, far
     beyond the rate at which a run is flagged as diverged (3000 deg/s by default).
     ``None`` anchors at ``(t, x)`` itself (``tau`` must then be 0).
     """

@@ -49,18 +49,20 @@ def _ramp(sig, t):
     return jnp.clip((t - sig.step_t0) / sig.step_rise, 0.0, 1.0)
 
 
-def sines_at(sig: Signal, t):
-    """``(sin, cos)`` of every sine's phase ``2 pi f t + phase`` at ``t``."""
-    return sin_cos(2 * jnp.pi * sig.sine_freq * t + sig.sine_phase)
-
-
-def _sines(sig, t, tau, sc):
-    """``(sin, cos)`` of every sine's phase at ``t + tau`` (``sc``: those at ``t``)."""
+def sines_at(sig: Signal, t, tau=0.0, sc=None):
+    """``(sin, cos)`` of every sine's phase ``2 pi f (t + tau) + phase`` (``sc``: those at
+    ``t``, rotated by the phase advance over ``tau`` when given)."""
     if sc is None:
-        sc = sines_at(sig, t)
+        return sin_cos(2 * jnp.pi * sig.sine_freq * (t + tau) + sig.sine_phase)
     if isinstance(tau, (int, float)) and tau == 0:
         return sc
     return rotate(sc, sin_cos(2 * jnp.pi * sig.sine_freq * tau))
+
+
+def _sines(sig, t, tau, sc):
+    if sc is None:
+        sc = sines_at(sig, t)
+    return sines_at(sig, t, tau, sc)
 
 
 def value(sig: Signal, t, tau=0.0, sc=None):

@@ -77,16 +77,17 @@ def test_signed_powers_match_their_definition():
         np.testing.assert_allclose(_numerics.spow(x, a), want, rtol=4 * np.finfo(dtype).eps)
 
 
-def test_sin_cos_near_matches_libm_within_a_quarter_turn():
+def test_sin_cos_near_matches_libm_within_its_range():
     dtype = _dtype()
     rng = np.random.default_rng(4)
     x0 = rng.uniform(-1e3, 1e3, 20000).astype(dtype)
-    x = (x0 + rng.uniform(-np.pi / 4, np.pi / 4, 20000)).astype(dtype)
+    d = _numerics.SMALL_ANGLE
+    x = (x0 + rng.uniform(-d, d, 20000)).astype(dtype)
     s, c = jax.jit(_numerics.sin_cos_near)(x, x0, _numerics.sin_cos(x0))
     # |sin| and |cos| <= 1: the rotation's rounding is absolute, a few eps
     eps = np.finfo(dtype).eps
-    np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), rtol=0, atol=4 * eps)
-    np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), rtol=0, atol=4 * eps)
+    np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), rtol=0, atol=2 * eps)
+    np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), rtol=0, atol=2 * eps)
     # exact derivatives: d/dx only (the anchor's sin/cos follow its angle)
     x0, x = jnp.asarray(0.3, dtype), jnp.asarray(0.5, dtype)
 
@@ -129,7 +130,7 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
     """The stage form (joint angles and sines rotated from an `Anchor` at the period start)
     gives the accelerations and kinematics of evaluating the stage's time and state from
     scratch: Case 1 (base sines, prescribed yaw ramp) with a 450 Hz load sine, a state
-    moved by up to half a quarter turn from the anchor's."""
+    moved from the anchor's by up to `_numerics.SMALL_ANGLE`."""
     dtype = _dtype()
     over = {"sim.mode": mode, "pitch.load_torque": {"sines": [{"amp": 0.3, "freq_hz": 450.0}]}}
     params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case1.toml", over), dtype)
@@ -137,7 +138,8 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
     rng = np.random.default_rng(5)
     vec = lambda scale: tuple(jnp.asarray(rng.normal() * scale, dtype) for _ in range(n))  # noqa: E731
     x0 = _plant.PlantState(vec(2.0), vec(3.0), vec(0.5), vec(2.0))
-    moved = tuple(a + jnp.asarray(rng.uniform(-0.39, 0.39), dtype) for a in x0.angle)
+    d = _numerics.SMALL_ANGLE
+    moved = tuple(a + jnp.asarray(rng.uniform(-d, d), dtype) for a in x0.angle)
     x = _plant.PlantState(moved, vec(3.0), vec(0.5), vec(2.0))
     t = jnp.asarray(1.004, dtype)  # on the yaw ramp
     anchor = _plant.anchor_at(params, t, x0)
@@ -148,6 +150,42 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
         np.testing.assert_allclose(acc, acc_ref, **tol)
         for name in ("omega_k", "omega_a", "domega_k", "domega_a"):
             np.testing.assert_allclose(getattr(kin, name), getattr(kin_ref, name), **tol)
+
+
+@pytest.mark.parametrize("mode", ["pitch", "two_axis"])
+def test_anchor_after_a_period_equals_a_fresh_anchor(mode, x64):
+    """`_plant.anchor_after` (the anchor rotated over one current-loop period) equals
+    `_plant.anchor_at` at the period's end: Case 1's base sines and yaw ramp, a 450 Hz
+    load sine, joint angles moved by a fast joint's change over the period."""
+    dtype = _dtype()
+    over = {"sim.mode": mode, "pitch.load_torque": {"sines": [{"amp": 0.3, "freq_hz": 450.0}]}}
+    params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case1.toml", over), dtype)
+    n = len(params.axes)
+    rng = np.random.default_rng(6)
+    angles = tuple(jnp.asarray(rng.uniform(-3.0, 3.0), dtype) for _ in range(n))
+    z = tuple(jnp.zeros((), dtype) for _ in range(n))
+    x0 = _plant.PlantState(angles, z, z, z)
+    dt = params.sim.dt
+    x1 = _plant.PlantState(tuple(a + jnp.asarray(40.0 * dt, dtype) for a in angles), z, z, z)
+    t = jnp.asarray(1.004, dtype)  # on the yaw ramp
+    after = _plant.anchor_after(params, t, _plant.anchor_at(params, t, x0), dt, x1)
+    fresh = _plant.anchor_at(params, t + dt, x1)
+    eps = float(np.finfo(dtype).eps)
+    for field in ("angles", "trig"):
+        leaves = zip(*(jax.tree_util.tree_leaves(getattr(a, field)) for a in (after, fresh)))
+        for mine, ref in leaves:
+            np.testing.assert_allclose(mine, ref, rtol=0, atol=4 * eps)
+    # a sine's phase 2 pi f t is itself rounded to ~eps |2 pi f t| in `anchor_at`
+    base = (params.base.p, params.base.q, params.base.r)
+    pairs = list(zip(base, after.base, fresh.base))
+    loads = tuple(params.axis(name).load for name in params.axes)
+    pairs += list(zip(loads, after.loads, fresh.loads))
+    if mode == "pitch":
+        pairs.append((params.yaw.prescribed_rate, after.yaw, fresh.yaw))
+    for sig, mine, ref in pairs:
+        phase = 2 * np.pi * float(np.max(np.asarray(sig.sine_freq), initial=0.0)) * (1.004 + dt)
+        for m, r in zip(mine, ref):
+            np.testing.assert_allclose(m, r, rtol=0, atol=4 * eps * (1.0 + phase))
 
 
 def _random_problem(seed):
