@@ -18,6 +18,7 @@ from .controllers import CONTROLLERS, RateMeasurement, stw
 
 # Speed knobs (static; benchmarks/README.md has the measurements behind them).
 NOISE_BLOCK = 32  # rate samples whose gyro noise is drawn in one vectorized call
+REANCHOR = 32  # rate samples between anchors computed from scratch (`anchor_for`)
 
 
 @jax.tree_util.register_dataclass
@@ -79,11 +80,34 @@ def init_state(params: Params) -> LoopState:
 
 def step(params: Params, state: LoopState, inputs: StepInputs):
     """One rate-loop period: ``(params, state, inputs) -> (state, outputs)``."""
+    t = inputs.index * params.sim.rate_period
+    anchor = _plant.anchor_at(params, t, _plant.unstack(state.plant))
+    state, outputs, _ = step_from(params, state, inputs, anchor)
+    return state, outputs
+
+
+def anchor_for(params: Params, state: LoopState, index, carried: _plant.Anchor):
+    """The `_plant.Anchor` `simulate` starts rate sample ``index`` from: the one the
+    previous step ended with (``carried``, rotated over its current-loop periods), and
+    every `REANCHOR`-th sample one computed from scratch, so that the rotations'
+    rounding stays within a few ulp. Measured: +2-6% over a fresh anchor at every
+    sample (`step`), whose six full sin/cos were 330 of Case 2's 726 operations outside
+    the current-loop periods; the conditional costs nothing measurable."""
+
+    def fresh():
+        t = index * params.sim.rate_period
+        return _plant.anchor_at(params, t, _plant.unstack(state.plant))
+
+    return jax.lax.cond(index % REANCHOR == 0, fresh, lambda: carried)
+
+
+def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _plant.Anchor):
+    """`step` from ``anchor``, the anchor of ``state`` at the sample's time; returns
+    ``(state, outputs, anchor)``, the last the anchor of the new state, by rotation."""
     sim = params.sim
     Ts = sim.rate_period
     t = inputs.index * Ts
-    x = _plant.unstack(state.plant)
-    anchor = _plant.anchor_at(params, t, x)  # also the first current period's
+    x = _plant.at_anchor(params, _plant.unstack(state.plant), anchor)
     _, kin = _plant.mechanics(params, t, x, 0.0, anchor)
 
     cmds, applied_cmds, new_axes, outs = [], [], [], []
@@ -135,6 +159,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
 
     def current_period(carry, j):
         x, stw_d, stw_q, anchor = carry
+        x = _plant.at_anchor(params, x, anchor)
         tj = t + j * sim.dt
         u_d, u_q, nd, nq = [], [], [], []
         for k, name in enumerate(params.axes):
@@ -155,20 +180,19 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         x = _plant.rk4(f, x, sim.dt, sim.substeps)
         # The next period's anchor goes through the loop carry: computed here, inside the
         # period that uses it, XLA would recompute it in each stage's fused loop. The last
-        # period's goes unused (carrying it into the next rate step measured +2-4%, not
-        # worth a second, hidden copy of the state).
+        # period's is returned: `simulate` carries it into the next rate step.
         return (x, tuple(nd), tuple(nq), _plant.anchor_after(params, tj, anchor, sim.dt, x)), None
 
     stw_d = tuple(a.stw_d for a in new_axes)
     stw_q = tuple(a.stw_q for a in new_axes)
     # Not unrolled: measured, unrolling the two current periods gained nothing and
     # doubled the compile time of the two-axis loop.
-    (x, stw_d, stw_q, _), _ = jax.lax.scan(
+    (x, stw_d, stw_q, anchor), _ = jax.lax.scan(
         current_period, (x, stw_d, stw_q, anchor), jnp.arange(sim.n_current)
     )
     new_axes = tuple(AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue) for k, a in enumerate(new_axes))
     outputs = StepOutputs(time=t, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]})
-    return LoopState(_plant.stack(x), new_axes), outputs
+    return LoopState(_plant.stack(x), new_axes), outputs, anchor
 
 
 def make_step():
@@ -211,11 +235,12 @@ def _simulate(
     key = jax.random.key(sim.seed)
 
     def body(carry, xs):
-        state, accs = carry
+        state, accs, anchor = carry
         index, noise = xs
-        state, out = step(params, state, StepInputs(index, noise))
+        anchor = anchor_for(params, state, index, anchor)
+        state, out, anchor = step_from(params, state, StepInputs(index, noise), anchor)
         accs = tuple(_metrics.update(acc, sim, out, k) for k, acc in enumerate(accs))
-        return (state, accs), out
+        return (state, accs, anchor), out
 
     def metrics_only(carry, xs):
         return body(carry, xs)[0], None
@@ -235,7 +260,9 @@ def _simulate(
             return jax.lax.scan(body, carry, xs)
         return jax.lax.scan(metrics_only, carry, xs)[0], None
 
-    carry = (init_state(params), tuple(_metrics.init(dtype) for _ in params.axes))
+    state = init_state(params)
+    anchor = _plant.anchor_at(params, jnp.zeros((), dtype), _plant.unstack(state.plant))
+    carry = (state, tuple(_metrics.init(dtype) for _ in params.axes), anchor)
     if trace_every is None:
         if checkpoint:
             size = _divisor_near(sim.n_rate, sim.n_rate**0.5)
@@ -264,7 +291,7 @@ def _simulate(
         carry, traces = jax.lax.scan(
             traced_block, carry, trace_every * jnp.arange(sim.n_rate // trace_every)
         )
-    state, accs = carry
+    state, accs, _ = carry
     metrics = {
         name: _metrics.finalize(acc, sim, CONTROLLERS[params.axis(name).controller].has_observer)
         for name, acc in zip(params.axes, accs)

@@ -121,6 +121,16 @@ def anchor_after(params: Params, t, anchor: Anchor, dt, x: PlantState) -> Anchor
     return Anchor(angles, trig, base, loads, yaw)
 
 
+def at_anchor(params: Params, x: PlantState, anchor: Anchor) -> PlantState:
+    """``x`` (`unstack` form) with its joint angles taken from ``anchor``, the anchor of
+    ``x`` itself (`anchor_at` and `anchor_after` store ``x``'s angles): the same values,
+    but as the anchor's own arrays the first RK4 stage recognizes them and uses the
+    anchor's sin/cos as they are, instead of rotating them by zero (a loop carry gives
+    the state and the anchor separate arrays)."""
+    angles = anchor.angles[1:] if params.sim.mode == "pitch" else anchor.angles
+    return PlantState(tuple(angles), x.rate, x.i_d, x.i_q)
+
+
 def _joint_trig(angle, anchor: Anchor, k: int):
     """``(sin, cos)`` of joint angle ``k`` at a stage: the anchor's own, or rotated."""
     if angle is anchor.angles[k]:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import jaxlos
+from jaxlos import _loop
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 CASE1, CASE2 = CONFIGS / "case1.toml", CONFIGS / "case2.toml"
@@ -300,12 +301,13 @@ def test_float32_close_to_float64(batch_run):
 @pytest.fixture(scope="module")
 def two_axis():
     """Case 1's base motion on the closed-loop 2-DOF gimbal (PID on yaw, SOSMC+FTDO on
-    pitch, the paper's dJ_A), 10 rate-loop samples; and the jitted public step."""
+    pitch, the paper's dJ_A), 40 rate-loop samples (more than `_loop.REANCHOR`); and the
+    jitted public step."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dJ_A triangle-inequality warning (test_config)
         p = jaxlos.load_config(
             CASE1,
-            {"sim.mode": "two_axis", "sim.horizon": 0.001, "metrics.steady_start": 0.0005,
+            {"sim.mode": "two_axis", "sim.horizon": 0.004, "metrics.steady_start": 0.002,
              "yaw.controller": "pid", "yaw.load_torque.const": 0.1},
         )  # fmt: skip
     assert p.axes == ("yaw", "pitch") and p.sim.gyro_noise
@@ -335,8 +337,11 @@ def test_jit_step_equals_eager_step(two_axis, x64):
 
 def test_scanning_the_public_step_reproduces_simulate(two_axis, x64):
     """A user loop over make_step() gives simulate's traces and final state (noise at
-    zero, so the inputs' noise draws do not matter)."""
+    zero, so the inputs' noise draws do not matter). `step` anchors its sin/cos afresh
+    at every sample, simulate carries them and re-anchors every `_loop.REANCHOR`
+    samples: the two agree to rounding."""
     p, step = two_axis
+    assert p.sim.n_rate > _loop.REANCHOR
     p = jaxlos.with_values(p, {"sim.gyro_std": 0.0})
     state = jaxlos.init_state(p)
     outs = []

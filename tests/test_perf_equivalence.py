@@ -188,6 +188,22 @@ def test_anchor_after_a_period_equals_a_fresh_anchor(mode, x64):
             np.testing.assert_allclose(m, r, rtol=0, atol=4 * eps * (1.0 + phase))
 
 
+def test_simulate_reanchors_every_reanchor_samples():
+    """`_loop.anchor_for` keeps the carried anchor between re-anchoring samples and
+    computes it from scratch on them (a carried anchor deliberately wrong here)."""
+    dtype = _dtype()
+    params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case2.toml"), dtype)
+    state = _loop.init_state(params)
+    x = _plant.unstack(state.plant)
+    t = lambda i: jnp.asarray(i * float(params.sim.rate_period), dtype)  # noqa: E731
+    wrong = jax.tree_util.tree_map(lambda a: a + 0.5, _plant.anchor_at(params, t(1), x))
+    n = _loop.REANCHOR
+    for index, want in ((n, _plant.anchor_at(params, t(n), x)), (n + 1, wrong)):
+        got = _loop.anchor_for(params, state, jnp.asarray(index), wrong)
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=0)
+
+
 def _random_problem(seed):
     rng = np.random.default_rng(seed)
     A, K = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))

@@ -1,5 +1,6 @@
 """The simulation the tuner differentiates: `jaxlos.step` scanned over the horizon with
-the in-scan metrics of `jaxlos._metrics`, as `jaxlos.simulate` does, plus two options.
+the in-scan metrics of `jaxlos._metrics` and the sin/cos anchor carried from step to step
+(`jaxlos._loop.step_from`), as `jaxlos.simulate` does, plus two options.
 
 - ``window > 0``: the scan is split into blocks of ``window`` rate-loop samples and the
   loop state's tangent is dropped (``stop_gradient``) at each block start. Each gain's
@@ -20,7 +21,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxlos import StepInputs, _metrics, init_state, step
+from jaxlos import StepInputs, _loop, _metrics, _plant, init_state
 from jaxlos.controllers import CONTROLLERS
 
 
@@ -41,23 +42,26 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
     n_axes = len(params.axes)
 
     def body(carry, index):
-        state, accs = carry
+        state, accs, anchor = carry
         if sim.gyro_noise:  # as jaxlos.simulate: one key per sample, folded from the seed
             noise = jax.random.normal(jax.random.fold_in(key, index), (n_axes,), dtype)
         else:
             noise = jnp.zeros((n_axes,), dtype)
-        state, out = step(params, state, StepInputs(index, noise))
+        anchor = _loop.anchor_for(params, state, index, anchor)  # as jaxlos.simulate
+        state, out, anchor = _loop.step_from(params, state, StepInputs(index, noise), anchor)
         accs = tuple(_metrics.update(acc, sim, out, k) for k, acc in enumerate(accs))
-        return (state, accs), None
+        return (state, accs, anchor), None
 
     def run(carry, first, length):
-        state, accs = carry
-        if window > 0:
-            state = jax.lax.stop_gradient(state)
-        carry, _ = jax.lax.scan(body, (state, accs), first + jnp.arange(length))
+        state, accs, anchor = carry
+        if window > 0:  # the anchor holds the state's sin/cos: its tangent goes too
+            state, anchor = jax.lax.stop_gradient((state, anchor))
+        carry, _ = jax.lax.scan(body, (state, accs, anchor), first + jnp.arange(length))
         return carry
 
-    carry = (init_state(params), tuple(_metrics.init(dtype) for _ in params.axes))
+    state = init_state(params)
+    anchor = _plant.anchor_at(params, jnp.zeros((), dtype), _plant.unstack(state.plant))
+    carry = (state, tuple(_metrics.init(dtype) for _ in params.axes), anchor)
     K = block_length(sim.n_rate, window, checkpoint, checkpoint_block)
     if K == 0:
         carry, _ = jax.lax.scan(body, carry, jnp.arange(sim.n_rate))
@@ -69,7 +73,7 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
         carry, _ = jax.lax.scan(block, carry, K * jnp.arange(n_blocks))
         if rest:
             carry = run(carry, n_blocks * K, rest)
-    _, accs = carry
+    _, accs, _ = carry
     out = {}
     for name, acc in zip(params.axes, accs):
         observer = CONTROLLERS[params.axis(name).controller].has_observer
