@@ -115,10 +115,7 @@ def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _pla
         axis = params.axis(name)
         controller = CONTROLLERS[axis.controller]
         a, b = nominal_model(params, name)
-        # The measured rate feeds the controller, the observer and every metric: kept in
-        # memory once rather than recomputed (with the kinematics under it) in each of
-        # the fused loops XLA makes of them.
-        rate, rate_dot = jax.lax.optimization_barrier((kin.rate(name), kin.rate_dot(name)))
+        rate, rate_dot = kin.rate(name), kin.rate_dot(name)
         rate_ref, rate_ref_dot = _signals.value_and_rate(axis.reference, t)
         ax = state.axes[k]
         pending = ax.queue[0] if sim.delay > 0 else None
