@@ -79,7 +79,10 @@ def init_state(params: Params) -> LoopState:
 
 
 def step(params: Params, state: LoopState, inputs: StepInputs):
-    """One rate-loop period: ``(params, state, inputs) -> (state, outputs)``."""
+    """One rate-loop period: ``(params, state, inputs) -> (state, outputs)``.
+
+    Its sin/cos anchor is computed from ``state`` (`simulate` carries it between steps
+    instead, `step_from`): the same numbers to rounding, and no extra state to carry."""
     t = inputs.index * params.sim.rate_period
     anchor = _plant.anchor_at(params, t, _plant.unstack(state.plant))
     state, outputs, _ = step_from(params, state, inputs, anchor)

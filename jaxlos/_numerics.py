@@ -144,9 +144,9 @@ def _sin_cos_jvp(primals, tangents):
 # --- Angles near an angle whose sine and cosine are known ------------------------------
 # The RK4 stages of one current-loop period evaluate the same angles (joint angles,
 # signal phases) at nearby points. Most of `sin_cos`' cost is its range reduction and the
-# quadrant selects, so each rate sample reduces each angle once and the current-loop
-# periods and their stages rotate that (sin, cos) pair by their small offset (angle
-# addition). The offsets are tiny (a joint rate times a fraction of a 50 us period), so
+# quadrant selects, so the loop reduces each angle now and then (`_plant.Anchor`) and
+# the current-loop periods and their stages rotate that (sin, cos) pair by their small
+# offset (angle addition). The offsets are tiny (a joint rate times a fraction of a 50 us period), so
 # a short Taylor series gives the offset's sin and cos to rounding (`_small_sin_cos`).
 
 SMALL_ANGLE = 1.0 / 16.0  # |offset| (rad) up to which `sin_cos_near` is exact to rounding

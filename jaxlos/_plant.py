@@ -69,12 +69,14 @@ class Anchor:
     """A current-loop period's start as its RK4 stages use it.
 
     The ``(sin, cos)`` of the joint angles and of every scenario sine's phase are computed
-    in full at each rate sample (`anchor_at`) and rotated from one current-loop period to
-    the next (`anchor_after`); each RK4 stage rotates them to its own time and state
+    in full now and then (`anchor_at`: at every `step`, every `_loop.REANCHOR` rate
+    samples in `simulate`) and rotated from one current-loop period to the next
+    (`anchor_after`); each RK4 stage rotates them to its own time and state
     (`_numerics.rotate`, `_numerics.sin_cos_near`: no range reduction). Measured with the
     command's XLA settings, Case 2 / Case 1 / the 2-DOF mode: rotating in the stages
     +5% / +11% / +11%; rotating between periods, with a short series for the joint
-    angles' small offsets, +14% / +19% / +9% more (benchmarks/README.md).
+    angles' small offsets, +14% / +19% / +9% more; carrying the anchor between rate
+    steps, +4% / +5% / +6% more (benchmarks/README.md).
     """
 
     angles: tuple  # joint angles (v1, v2); in pitch mode v1 is the prescribed yaw angle
@@ -102,8 +104,8 @@ def anchor_after(params: Params, t, anchor: Anchor, dt, x: PlantState) -> Anchor
     variant, which XLA computes once, outside the loop), the joint angles' by their
     change (`_numerics.sin_cos_near`). Equal to `anchor_at` to a few ulp, for a fraction
     of its cost (no range reduction; `anchor_at`'s ``sin`` and ``cos`` are each a fused
-    loop that evaluates both polynomials). The loop re-anchors with `anchor_at` at every
-    rate sample, so the rounding does not build up over a run."""
+    loop that evaluates both polynomials). `simulate` re-anchors with `anchor_at` every
+    `_loop.REANCHOR` rate samples, so the rounding does not build up over a run."""
     base = tuple(
         _signals.sines_at(sig, t, dt, sc)
         for sig, sc in zip((params.base.p, params.base.q, params.base.r), anchor.base)
