@@ -146,8 +146,9 @@ def _sin_cos_jvp(primals, tangents):
 # signal phases) at nearby points. Most of `sin_cos`' cost is its range reduction and the
 # quadrant selects, so the loop reduces each angle now and then (`_plant.Anchor`) and
 # the current-loop periods and their stages rotate that (sin, cos) pair by their small
-# offset (angle addition). The offsets are tiny (a joint rate times a fraction of a 50 us period), so
-# a short Taylor series gives the offset's sin and cos to rounding (`_small_sin_cos`).
+# offset (angle addition). The offsets are tiny (a joint rate times a fraction of a
+# 50 us period), so a short Taylor series gives the offset's sin and cos to rounding
+# (`_small_sin_cos`).
 
 SMALL_ANGLE = 1.0 / 16.0  # |offset| (rad) up to which `sin_cos_near` is exact to rounding
 # Taylor coefficients of (sin d - d) / d^3 and (cos d - 1 + d^2/2) / d^4 in z = d^2. At
