@@ -35,6 +35,7 @@ SCENARIOS = ("case2", "case1", "two_axis")
 # the batch split over them) and XLA's defaults, which code importing jaxlos gets unless
 # it sets XLA_FLAGS itself.
 SETTINGS = ("jaxlos", "default")
+REPEAT = "case2 (again, last)"  # the Case 2 float64 run repeated at the end of the suite
 TARGETS = dict(
     case2_f64_4096=4.5e7, case2_f32_4096=9e7, others_within=2.0, over_numpy=20.0,
     jacfwd_ratio=4.0, reverse_memory_bytes=2e9, compile_s=10.0,
@@ -92,6 +93,12 @@ def plan(quick: bool, full: bool):
         kw = dict(mode=mode, batch=4096, n_rate=20000, run=full and mode != "reverse_plain",
                   xla_flags=flags)  # fmt: skip
         tasks.append((f"memory {mode} 4096x20000", "gradient_memory", kw, 3600))
+    # The headline again, last: a shared machine's speed moves by up to 20% from one
+    # minute to the next, and one slow phase in the first run would set every ratio.
+    kw = dict(scenario="case2", dtype="float64", batches=(1024, 4096), target=target,
+              reps=reps, xla_flags=xla_flags("jaxlos"), setting="jaxlos", label=REPEAT)  # fmt: skip
+    tasks.append(("throughput case2 float64 again (jaxlos XLA settings)", "jaxlos_throughput",
+                  kw, 900))  # fmt: skip
     return tasks
 
 
@@ -107,11 +114,14 @@ def worker(name: str, kwargs: dict):
         "gradient_memory": gradient.gradient_memory,
     }[name]
     setting = kwargs.pop("setting", None)
+    label = kwargs.pop("label", None)
     kwargs.pop("xla_flags", None)  # run_task put them in this process' XLA_FLAGS
     result = fn(**kwargs)
-    if setting:
-        for rec in result if isinstance(result, list) else [result]:
+    for rec in result if isinstance(result, list) else [result]:
+        if setting:
             rec.update(setting=setting, xla_flags=os.environ.get("XLA_FLAGS", ""))
+        if label:
+            rec.update(scenario=label)
     print("RESULT " + json.dumps(result), flush=True)
 
 
@@ -192,7 +202,7 @@ def tables(results) -> str:
                 f"{_g(ratio)} |"
             )
         for setting, table in rows.items():
-            for scenario in ("case2", "case2 k1 grid (run_batch)"):
+            for scenario in ("case2", REPEAT, "case2 k1 grid (run_batch)"):
                 for b, rec in sorted(table.get((scenario, "float64"), {}).items()):
                     if b in (1, 1024, 4096):
                         v = _sci(rec["variant_steps_per_s"])
@@ -262,9 +272,14 @@ def targets(results):
     rows = _by_setting(results["throughput"])
     for setting, table in rows.items():
         tp = {k: {b: r["variant_steps_per_s"] for b, r in v.items()} for k, v in table.items()}
-        c2 = tp.get(("case2", "float64"), {}).get(4096)
+        # Case 2's two runs: the ratios take the faster (stricter for "within 2x"; both
+        # are shown against numpy, met only if both are)
+        c2_runs = [tp.get((sc, "float64"), {}).get(4096) for sc in ("case2", REPEAT)]
+        c2_runs = [v for v in c2_runs if v]
+        c2 = max(c2_runs, default=None)
         for (scenario, dtype), goal in (
             (("case2", "float64"), "case2_f64_4096"),
+            ((REPEAT, "float64"), "case2_f64_4096"),
             (("case2", "float32"), "case2_f32_4096"),
             (("case2 k1 grid (run_batch)", "float64"), "case2_f64_4096"),
             (("case2 k1 grid (run_batch)", "float32"), "case2_f32_4096"),
@@ -278,15 +293,21 @@ def targets(results):
             v = tp.get((sc, "float64"), {}).get(4096)
             if v and c2:
                 ok = c2 / v <= TARGETS["others_within"]
-                out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2",
+                out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2 "
+                                f"(the faster of its {len(c2_runs)} runs)",
                                 f"{c2 / v:.2f}x slower", "<= 2x", ok))  # fmt: skip
         base = results.get("baselines")
         for rec in base["records"] if base else []:
-            ours = tp.get((rec.get("scenario", "case2"), "float64"), {}).get(4096)
-            if rec["implementation"].startswith("numpy") and rec["batch"] == 4096 and ours:
-                r = ours / rec["variant_steps_per_s"]
+            scenario = rec.get("scenario", "case2")
+            runs = [tp.get((scenario, "float64"), {}).get(4096)]
+            if scenario == "case2":
+                runs = c2_runs
+            runs = [v for v in runs if v]
+            if rec["implementation"].startswith("numpy") and rec["batch"] == 4096 and runs:
+                rs = [v / rec["variant_steps_per_s"] for v in runs]
                 what = f"[{setting}] jaxlos / {rec['implementation']} at B=4096"
-                out.append(line(what, f"{r:.1f}x", ">= 20x", r >= TARGETS["over_numpy"]))
+                ok = min(rs) >= TARGETS["over_numpy"]
+                out.append(line(what, " and ".join(f"{r:.1f}x" for r in rs), ">= 20x", ok))
         worst = max(r[max(r)]["compile_s"] for r in table.values())
         out.append(line(f"[{setting}] simulate compile (slowest loop)", f"{worst:.1f} s", "< 10 s",
                         worst < TARGETS["compile_s"]))  # fmt: skip
