@@ -293,8 +293,8 @@ def targets(results):
             v = tp.get((sc, "float64"), {}).get(4096)
             if v and c2:
                 ok = c2 / v <= TARGETS["others_within"]
-                out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2 "
-                                f"(the faster of its {len(c2_runs)} runs)",
+                runs = f" (the faster of its {len(c2_runs)} runs)" if len(c2_runs) > 1 else ""
+                out.append(line(f"[{setting}] {sc} float64 B=4096 within 2x of Case 2{runs}",
                                 f"{c2 / v:.2f}x slower", "<= 2x", ok))  # fmt: skip
         base = results.get("baselines")
         for rec in base["records"] if base else []:
