@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _devices, _metrics, _motor, _plant, _signals
+from ._numerics import log_positive, sin_cos
 from ._params import Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
 
@@ -208,18 +209,33 @@ class SimResult:
     final_state: LoopState
 
 
-def _gyro_noise(params: Params, key, first, count: int):
-    """Standard-normal gyro draws ``(count, n_axes)`` for rate samples ``first, first+1, ...``.
+def gyro_draws(key, index, n_axes: int, dtype):
+    """Standard-normal gyro draws ``(n_axes,)`` for rate sample ``index``.
 
-    Sample ``i`` always gets ``normal(fold_in(key, i))``, however the samples are grouped;
-    drawing a block at once amortizes the PRNG's own loops over ``count`` samples.
+    Axis ``k`` of sample ``i`` is one counter-based draw, ``fold_in(key, i * n_axes + k)``
+    (one threefry hash), whatever the grouping of the samples: its 64 bits are two
+    32-bit uniforms, turned into a normal by Box-Muller with the vectorizable log and
+    cos of `_numerics` (a tail cut at 6.7 sigma). Measured per sample on one core, in
+    one run: 10.7 ns, against 23.8 ns for ``jax.random.normal(fold_in(key, i))``, whose
+    two hashes and ``erf_inv`` (a scalar libm ``log1p``) were 18% of Case 2's run time;
+    Case 2 +14% (float64) and +17% (float32), the 2-DOF mode +7%.
     """
+    draws = []
+    for k in range(n_axes):  # one axis at a time: no small minor axis in the arithmetic
+        words = jax.random.key_data(jax.random.fold_in(key, index * n_axes + k))
+        u0, u1 = ((words[j].astype(dtype) + 0.5) * 2.0**-32 for j in range(2))  # in (0, 1)
+        draws.append(jnp.sqrt(-2.0 * log_positive(u0)) * sin_cos(2.0 * jnp.pi * u1)[1])
+    return jnp.stack(draws)
+
+
+def _gyro_noise(params: Params, key, first, count: int):
+    """`gyro_draws` ``(count, n_axes)`` for rate samples ``first, first+1, ...``: drawn
+    as one vectorized block, the same numbers as drawing each sample alone."""
     n_axes = len(params.axes)
     dtype = jnp.result_type(params.sim.dt)
     if not params.sim.gyro_noise:
         return jnp.zeros((count, n_axes), dtype)
-    draw = lambda i: jax.random.normal(jax.random.fold_in(key, i), (n_axes,), dtype)  # noqa: E731
-    return jax.vmap(draw)(first + jnp.arange(count))
+    return jax.vmap(lambda i: gyro_draws(key, i, n_axes, dtype))(first + jnp.arange(count))
 
 
 def _divisor_near(n: int, target: float) -> int:

@@ -199,6 +199,35 @@ def _sin_cos_near_jvp(primals, tangents):
     return (sin, cos), (cos * dx, -sin * dx)
 
 
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10  # hi: 32 bits
+
+
+def log_positive(x):
+    """Natural log of a positive, normal, finite ``x``, vectorizable (XLA's CPU ``log`` is
+    a scalar libm call): ``x = 2^e m`` with ``m`` in [sqrt(1/2), sqrt(2)), then
+    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, ``|s| <= 0.172``, from its series
+    (to s^21 in float64, s^11 in float32: the first omitted terms are below half an ulp).
+    1-2 ulp against libm; no derivative rule (the noise draws need none)."""
+    f64 = x.dtype == jnp.float64
+    utype, mbits, bias = (jnp.uint64, 52, 1023) if f64 else (jnp.uint32, 23, 127)
+    bits = lax.bitcast_convert_type(x, utype)
+    e = lax.shift_right_logical(bits, utype(mbits)).astype(x.dtype) - bias
+    mantissa = (bits & utype((1 << mbits) - 1)) | (utype(bias) << utype(mbits))
+    m = lax.bitcast_convert_type(mantissa, x.dtype)  # in [1, 2)
+    big = m > math.sqrt(2.0)
+    m = jnp.where(big, 0.5 * m, m)
+    e = jnp.where(big, e + 1.0, e)
+    f = m - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    terms = 10 if f64 else 5
+    series = _horner(z, tuple(1.0 / (2 * k + 3) for k in range(terms)))  # 1/3, 1/5, ...
+    log_m = 2.0 * s + 2.0 * s * z * series
+    if f64:
+        return e * _LN2_HI + (log_m + e * _LN2_LO)
+    return e * math.log(2.0) + log_m
+
+
 @jax.custom_jvp
 def cbrt(x):
     """Real cube root, vectorizable: musl's cbrt (bit-level first guess, polynomial, one

@@ -256,10 +256,37 @@ def test_block_noise_is_one_draw_per_sample():
     )
     key = jax.random.key(3)
     block = _loop._gyro_noise(p, key, 40, 8)
-    single = jnp.stack(
-        [jax.random.normal(jax.random.fold_in(key, i), (1,), block.dtype) for i in range(40, 48)]
-    )
+    single = jnp.stack([_loop.gyro_draws(key, i, 1, block.dtype) for i in range(40, 48)])
     np.testing.assert_array_equal(block, single)
+
+
+def test_gyro_draws_are_standard_normal():
+    """Moments and quantiles of 2e5 draws over two axes against N(0, 1), and the axes and
+    samples uncorrelated (each is its own counter)."""
+    key = jax.random.key(11)
+    z = np.asarray(jax.jit(jax.vmap(lambda i: _loop.gyro_draws(key, i, 2, _dtype())))(
+        jnp.arange(100_000)), np.float64)  # fmt: skip
+    flat = z.ravel()
+    assert abs(flat.mean()) < 0.01 and abs(flat.std() - 1.0) < 0.01  # 4-5 standard errors
+    assert abs(np.mean(flat**3)) < 0.03 and abs(np.mean(flat**4) - 3.0) < 0.06
+    # quantiles: 0.5%, 2.5%, 16%, 50%, 84%, 97.5%, 99.5% of N(0, 1)
+    q = np.quantile(flat, [0.005, 0.025, 0.16, 0.5, 0.84, 0.975, 0.995])
+    np.testing.assert_allclose(q, [-2.576, -1.960, -0.994, 0.0, 0.994, 1.960, 2.576], atol=0.04)
+    assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.01
+    assert abs(np.corrcoef(z[:-1, 0], z[1:, 0])[0, 1]) < 0.01
+
+
+def test_log_positive_matches_libm():
+    dtype = _dtype()
+    rng = np.random.default_rng(2)
+    decades = 300 if dtype == np.float64 else 37
+    x = np.concatenate(
+        [rng.uniform(0.0, 1.0, 20000), 10.0 ** rng.uniform(-decades, decades, 20000)]
+    )
+    x = x[x > np.finfo(dtype).tiny].astype(dtype)
+    y = jax.jit(_numerics.log_positive)(x)
+    assert _ulps(y, np.log(x.astype(np.float64)).astype(dtype)).max() <= 2
+    assert float(_numerics.log_positive(jnp.asarray(1.0, dtype))) == 0.0
 
 
 def test_numpy_benchmark_loop_is_the_jaxlos_loop(x64):

@@ -43,8 +43,8 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
 
     def body(carry, index):
         state, accs, anchor = carry
-        if sim.gyro_noise:  # as jaxlos.simulate: one key per sample, folded from the seed
-            noise = jax.random.normal(jax.random.fold_in(key, index), (n_axes,), dtype)
+        if sim.gyro_noise:  # as jaxlos.simulate: the same draw per sample
+            noise = _loop.gyro_draws(key, index, n_axes, dtype)
         else:
             noise = jnp.zeros((n_axes,), dtype)
         anchor = _loop.anchor_for(params, state, index, anchor)  # as jaxlos.simulate
