@@ -84,10 +84,14 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
 
     Its sin/cos anchor is computed from ``state`` (`simulate` carries it between steps
     instead, `step_from`): the same numbers to rounding, and no extra state to carry."""
-    t = inputs.index * params.sim.rate_period
-    anchor = _plant.anchor_at(params, t, _plant.unstack(state.plant))
-    state, outputs, _ = step_from(params, state, inputs, anchor)
+    state, outputs, _ = step_from(params, state, inputs, fresh_anchor(params, state, inputs.index))
     return state, outputs
+
+
+def fresh_anchor(params: Params, state: LoopState, index) -> _plant.Anchor:
+    """The `_plant.Anchor` of ``state`` at rate sample ``index``, computed from scratch."""
+    t = index * params.sim.rate_period
+    return _plant.anchor_at(params, t, _plant.unstack(state.plant))
 
 
 def anchor_for(params: Params, state: LoopState, index, carried: _plant.Anchor):
@@ -97,12 +101,27 @@ def anchor_for(params: Params, state: LoopState, index, carried: _plant.Anchor):
     rounding stays within a few ulp. Measured: +2-6% over a fresh anchor at every
     sample (`step`), whose six full sin/cos were 330 of Case 2's 726 operations outside
     the current-loop periods; the conditional costs nothing measurable."""
-
-    def fresh():
-        t = index * params.sim.rate_period
-        return _plant.anchor_at(params, t, _plant.unstack(state.plant))
-
+    fresh = lambda: fresh_anchor(params, state, index)  # noqa: E731
     return jax.lax.cond(index % REANCHOR == 0, fresh, lambda: carried)
+
+
+def init_carry(params: Params):
+    """What `simulate` (and the tuner's rollout) carry from sample to sample, at rest:
+    ``(state, metric accumulators per axis, anchor)``."""
+    state = init_state(params)
+    dtype = jnp.result_type(params.sim.dt)
+    accs = tuple(_metrics.init(dtype) for _ in params.axes)
+    return state, accs, fresh_anchor(params, state, 0)
+
+
+def carried_step(params: Params, carry, inputs: StepInputs):
+    """One rate sample of `simulate`'s scan: `step_from` with the anchor carried
+    (`anchor_for`), then the in-scan metrics; ``(carry, outputs)``."""
+    state, accs, anchor = carry
+    anchor = anchor_for(params, state, inputs.index, anchor)
+    state, out, anchor = step_from(params, state, inputs, anchor)
+    accs = tuple(_metrics.update(acc, params.sim, out, k) for k, acc in enumerate(accs))
+    return (state, accs, anchor), out
 
 
 def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _plant.Anchor):
@@ -247,16 +266,10 @@ def _simulate(
     params: Params, trace_every: int | None = None, checkpoint: bool = False
 ) -> SimResult:
     sim = params.sim
-    dtype = jnp.result_type(sim.dt)
     key = jax.random.key(sim.seed)
 
     def body(carry, xs):
-        state, accs, anchor = carry
-        index, noise = xs
-        anchor = anchor_for(params, state, index, anchor)
-        state, out, anchor = step_from(params, state, StepInputs(index, noise), anchor)
-        accs = tuple(_metrics.update(acc, sim, out, k) for k, acc in enumerate(accs))
-        return (state, accs, anchor), out
+        return carried_step(params, carry, StepInputs(*xs))
 
     def metrics_only(carry, xs):
         return body(carry, xs)[0], None
@@ -276,9 +289,7 @@ def _simulate(
             return jax.lax.scan(body, carry, xs)
         return jax.lax.scan(metrics_only, carry, xs)[0], None
 
-    state = init_state(params)
-    anchor = _plant.anchor_at(params, jnp.zeros((), dtype), _plant.unstack(state.plant))
-    carry = (state, tuple(_metrics.init(dtype) for _ in params.axes), anchor)
+    carry = init_carry(params)
     if trace_every is None:
         if checkpoint:
             size = _divisor_near(sim.n_rate, sim.n_rate**0.5)

@@ -68,12 +68,6 @@ def sines_at(sig: Signal, t, tau=0.0, sc=None):
     return rotate(sc, sin_cos(2 * jnp.pi * sig.sine_freq * tau))
 
 
-def _sines(sig, t, tau, sc):
-    if sc is None:
-        sc = sines_at(sig, t)
-    return sines_at(sig, t, tau, sc)
-
-
 def value(sig: Signal, t, tau=0.0, sc=None):
     """Signal value at time ``t + tau``."""
     out = sig.const
@@ -81,7 +75,7 @@ def value(sig: Signal, t, tau=0.0, sc=None):
         s = _ramp(sig, t + tau)
         out = out + jnp.sum(sig.step_amp * s * s * (3.0 - 2.0 * s), axis=-1)
     if _count(sig.sine_amp):
-        out = out + jnp.sum(sig.sine_amp * _sines(sig, t, tau, sc)[0], axis=-1)
+        out = out + jnp.sum(sig.sine_amp * sines_at(sig, t, tau, sc)[0], axis=-1)
     return out
 
 
@@ -104,7 +98,7 @@ def integral(sig: Signal, t, tau=0.0, sc=None):
         sin_phase, cos_phase = sin_cos(sig.sine_phase)
         sine_int = jnp.where(
             w > 0,
-            sig.sine_amp * (cos_phase - _sines(sig, t, tau, sc)[1]) / safe_w,
+            sig.sine_amp * (cos_phase - sines_at(sig, t, tau, sc)[1]) / safe_w,
             sig.sine_amp * sin_phase * end,
         )
         out = out + jnp.sum(sine_int, axis=-1)

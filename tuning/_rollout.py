@@ -21,7 +21,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxlos import StepInputs, _loop, _metrics, _plant, init_state
+from jaxlos import StepInputs, _loop, _metrics
 from jaxlos.controllers import CONTROLLERS
 
 
@@ -42,15 +42,11 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
     n_axes = len(params.axes)
 
     def body(carry, index):
-        state, accs, anchor = carry
         if sim.gyro_noise:  # as jaxlos.simulate: the same draw per sample
             noise = _loop.gyro_draws(key, index, n_axes, dtype)
         else:
             noise = jnp.zeros((n_axes,), dtype)
-        anchor = _loop.anchor_for(params, state, index, anchor)  # as jaxlos.simulate
-        state, out, anchor = _loop.step_from(params, state, StepInputs(index, noise), anchor)
-        accs = tuple(_metrics.update(acc, sim, out, k) for k, acc in enumerate(accs))
-        return (state, accs, anchor), None
+        return _loop.carried_step(params, carry, StepInputs(index, noise))[0], None
 
     def run(carry, first, length):
         state, accs, anchor = carry
@@ -59,9 +55,7 @@ def rollout(params, window: int = 0, checkpoint: bool = False, checkpoint_block:
         carry, _ = jax.lax.scan(body, (state, accs, anchor), first + jnp.arange(length))
         return carry
 
-    state = init_state(params)
-    anchor = _plant.anchor_at(params, jnp.zeros((), dtype), _plant.unstack(state.plant))
-    carry = (state, tuple(_metrics.init(dtype) for _ in params.axes), anchor)
+    carry = _loop.init_carry(params)
     K = block_length(sim.n_rate, window, checkpoint, checkpoint_block)
     if K == 0:
         carry, _ = jax.lax.scan(body, carry, jnp.arange(sim.n_rate))
