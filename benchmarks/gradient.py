@@ -1,4 +1,4 @@
-"""Cost of a gradient through the simulator (design.md 5).
+"""Cost of a gradient through the simulator.
 
 The objective: the batch mean of the steady RMS rate error of Case 2 with the six
 SOSMC+FTDO gains (k1, k2, L, lambda0, lambda1, lambda2) shared by all variants, smooth

@@ -1,7 +1,7 @@
 """The pitch loop (paper Case 1/2 mode: yaw prescribed) written independently in numpy.
 
-Same equations as jaxlos (../shared/paper.md, ../shared/design.md sections 2-4), written
-from the spec rather than from jaxlos' code, for two uses:
+Same equations as jaxlos (the paper's eq. 1-10 with the choices of docs/model.md), written
+from the equations rather than from jaxlos' code, for two uses:
 
 - a speed baseline: the loop vectorized over a batch of variants with numpy
   (``backend=NUMPY``), and the same code on Python floats for one variant
@@ -64,7 +64,7 @@ NUMPY, PYTHON = _Numpy(), _Python()
 @dataclass
 class Signal:
     """const + sum amp_i sin(2 pi f_i t + phase_i) + sum step_j h((t - t0_j) / rise_j),
-    h the C1 smoothstep 3s^2 - 2s^3 (design.md 2.4). Arrays: one row per variant."""
+    h the C1 smoothstep 3s^2 - 2s^3 (docs/model.md, section 8). Arrays: one row per variant."""
 
     const: object
     sine_amp: tuple = ()

@@ -35,18 +35,16 @@ def spread(tree, size: int):
     return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
 
 
-# Variants per device in one pass of the simulation loop. Measured (benchmarks/README.md):
-# with each loop compiled as one kernel the loop is bound by the traffic between the
-# cache and the arrays of the batch (every per-variant parameter is read again in each
-# fused loop), and a pass whose arrays fit the core's cache is faster: Case 2 at 4096
-# variants 2.3e7 -> 2.7e7 variant-steps/s with 128 per device; with 512-bit vectors, 64
-# per device (half a kilobyte per float64 array) +11% more in float64, +3% in float32.
-# With XLA's defaults every fused loop is a separately launched kernel and chunks that
-# small are 2x slower, so none are used.
+# Variants per device in one pass of the simulation loop. With each loop compiled as one
+# kernel, the loop is bound by reading the batch's per-variant arrays (each fused loop
+# reads again what it uses), so a pass whose arrays stay in the core's first-level cache
+# (64 float64 variants: half a kilobyte per array) is faster. With XLA's defaults every
+# fused loop is its own kernel launch and passes this small are slower, so none are used.
+# The measurements are in benchmarks/README.md ("Levers").
 CHUNK_PER_DEVICE = 64
-# Passes cost compile time (the tuner's kernels, a few hundred variants each: 26 -> 31 s
-# for `jaxlos tune`, for 0.6 s less run time), so a batch is split only into this many
-# passes or more (1024 variants or more on 2 devices).
+# Each pass costs compile time, which a small batch (the tuner's kernels hold a few
+# hundred variants) does not win back, so a batch is split only into this many passes or
+# more (1024 variants or more on 2 devices).
 MIN_PASSES = 8
 
 

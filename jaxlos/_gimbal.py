@@ -1,4 +1,4 @@
-"""Two-axis gimbal rigid-body dynamics (paper eq. 1-5, design.md 2.1-2.2).
+"""Two-axis gimbal rigid-body dynamics (paper eq. 1-5; docs/model.md, sections 2-3).
 
 Frames: base B, outer (yaw) gimbal K turning by ``v1`` about z, inner (pitch) gimbal A
 turning by ``v2`` about y. Each body's Euler equation is written in vector form with
@@ -256,8 +256,7 @@ def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, trig, dq, torques):
     rhs = (torques[0] - r0[0], torques[1] - r0[1])
     det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
     # Cramer's rule, both accelerations from one fused loop (`computed_together`): as two
-    # loops, each computed the kinematics and rows both need (measured, 2-DOF float64
-    # +17%; benchmarks/README.md).
+    # loops, each would compute the kinematics and rows both need (benchmarks/README.md).
     ddq = computed_together(
         (m[1][1] * rhs[0] - m[0][1] * rhs[1]) / det, (m[0][0] * rhs[1] - m[1][0] * rhs[0]) / det
     )

@@ -1,4 +1,4 @@
-"""Surface PMSM in the dq frame (paper eq. 6-8, design.md 2.3).
+"""Surface PMSM in the dq frame (paper eq. 6-8; docs/model.md, section 4).
 
     did/dt = (ud - Rs id + L n_p w iq) / L
     diq/dt = (uq - Rs iq - L n_p w id - n_p phi w) / L

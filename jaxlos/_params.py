@@ -28,7 +28,7 @@ def static(**kwargs):
 @dataclass(frozen=True)
 class Plant:
     """Gimbal inertias. The true inertia is ``inertia_scale * (nominal + delta)``; the
-    controllers know only the nominal one (design.md 3)."""
+    controllers know only the nominal one (docs/model.md, section 5)."""
 
     J_A_nominal: jax.Array  # inner (pitch) gimbal, kg m^2, 3x3
     dJ_A: jax.Array

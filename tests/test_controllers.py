@@ -451,7 +451,7 @@ def test_observer_converges_when_L_bounds_the_disturbance(paper_runs, noise_free
 def test_table_I_L_breaks_assumption_1_in_case2(paper_runs, noise_free):
     """Claim vs result: Table I's L = 15 is below Case 2's |d''| = 0.35 pi^2 / J (about
     27.6), so Assumption 1 fails; measured, the estimate then does not converge and its
-    error is several times the L = 60 one (numbers in the README's reproduction notes)."""
+    error is several times the L = 60 one (numbers in the README's claims section)."""
     runs = paper_runs["case2"]
     table_L = CONTROLLERS["sosmc_ftdo"].defaults["L"]
     bound = _case2_load_second_derivative_bound()

@@ -8,7 +8,7 @@ With ``dw/dt = g(w) + b u + d``:
     z2' = v2,                v2 = -lambda2 L sign(z2 - v1)
 
 ``z1`` estimates ``d`` and ``z2`` its derivative; the states advance by explicit Euler at
-the rate-loop period (design.md 4).
+the rate-loop period (docs/model.md, section 5.1).
 """
 
 from dataclasses import dataclass

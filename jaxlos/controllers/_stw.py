@@ -30,9 +30,8 @@ DEFAULTS = dict(k1=3000.0, k2=4.4e6)
 def voltage(gains: STWGains, v, i_ref, i, Rs, L, period, eps=0.0):
     """Voltage command and next integral state ``v`` for one current-loop period.
 
-    The two come out of one fused loop (`computed_together`), which computes the error's
-    sign and root for both: measured, Case 2 float64 +4.9%, float32 +7.8%, the 2-DOF
-    mode +6% (benchmarks/README.md)."""
+    The two come out of one fused loop (`computed_together`), so that the error's sign
+    and root are computed once for both (benchmarks/README.md, "Levers")."""
     e = i_ref - i
     sgn, root = sign_and_root(e, eps)
     u = Rs * i + L * (gains.k1 * root + v)
