@@ -173,24 +173,26 @@ def _signal(r: _Reader, name, default_const=0.0, scale=1.0) -> _signals.Signal:
     return _signals.Signal(np.asarray(const), *step_cols, *sine_cols)
 
 
-def _gains(r: _Reader, cls, defaults):
+def _gains(r: _Reader, spec):
+    """The ``gains`` table of an axis for registry entry ``spec``: its defaults filled in,
+    every gain positive except those the controller says may be zero."""
     g = r.sub("gains")
     for key in g.table:
-        if key not in defaults:
-            raise g.error(key, "a gain of this controller: " + ", ".join(defaults))
+        if key not in spec.defaults:
+            raise g.error(key, "a gain of this controller: " + ", ".join(spec.defaults))
     values = {
-        k: g.number(k, v, nonnegative=(k == "kd"), positive=(k != "kd"))
-        for k, v in defaults.items()
+        k: g.number(k, v, nonnegative=k in spec.may_be_zero, positive=k not in spec.may_be_zero)
+        for k, v in spec.defaults.items()
     }
     g.done()
-    return cls(**values)
+    return spec.gains(**values)
 
 
 def _axis(r: _Reader, name, motor: Motor, default_ref) -> Axis:
     a = r.sub(name)
     controller = a.string("controller", "sosmc_ftdo", tuple(CONTROLLERS))
     spec = CONTROLLERS[controller]
-    gains = _gains(a, spec.gains, spec.defaults)
+    gains = _gains(a, spec)
     c = a.sub("current_gains")
     current = STWGains(**{k: c.number(k, v, positive=True) for k, v in stw.DEFAULTS.items()})
     c.done()

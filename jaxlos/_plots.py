@@ -7,10 +7,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ._io import atomic_write  # noqa: E402
+from .controllers import color_of, label_of  # noqa: E402
 
 DEG = 180.0 / np.pi
-LABELS = {"pid": "PID", "smc": "SMC", "ftc": "FTC", "sosmc_ftdo": "SOSMC+FTDO"}
-COLORS = {"pid": "tab:blue", "smc": "tab:orange", "ftc": "tab:green", "sosmc_ftdo": "tab:red"}
 
 
 def _save(fig, path):
@@ -27,9 +26,10 @@ def rate_figure(traces: dict, axis_index: int, axis_name: str, title: str, path,
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     for name, tr in traces.items():
         t = tr["time"]
-        top.plot(t, DEG * tr["rate"][:, axis_index], color=COLORS[name], lw=1, label=LABELS[name])
+        style = dict(color=color_of(name), label=label_of(name))
+        top.plot(t, DEG * tr["rate"][:, axis_index], lw=1, **style)
         err = DEG * (tr["rate"][:, axis_index] - tr["rate_ref"][:, axis_index])
-        bottom.plot(t, err, color=COLORS[name], lw=0.8, label=LABELS[name])
+        bottom.plot(t, err, lw=0.8, **style)
     first = next(iter(traces.values()))
     top.plot(first["time"], DEG * first["rate_ref"][:, axis_index], "k--", lw=1, label="reference")
     top.set_ylabel(f"{axis_name} rate (deg/s)")
@@ -55,8 +55,8 @@ def current_figure(traces: dict, axis_index: int, axis_name: str, title: str, pa
     for ax, (name, tr) in zip(axes[:, 0], traces.items()):
         t = tr["time"]
         ax.plot(t, tr["iq_cmd"][:, axis_index], color="0.6", lw=0.6, label="command iq*")
-        ax.plot(t, tr["i_q"][:, axis_index], color=COLORS[name], lw=0.8, label="current iq")
-        ax.set_ylabel(f"{LABELS[name]}\niq (A)")
+        ax.plot(t, tr["i_q"][:, axis_index], color=color_of(name), lw=0.8, label="current iq")
+        ax.set_ylabel(f"{label_of(name)}\niq (A)")
         ax.legend(loc="upper right", fontsize=7)
     axes[0, 0].set_title(title)
     axes[-1, 0].set_xlabel("time (s)")

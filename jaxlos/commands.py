@@ -15,6 +15,9 @@ from ._metrics import METRICS
 from .controllers import CONTROLLERS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+# `reproduce` runs the paper's controllers, whatever else is registered: its claims and
+# figures are the paper's.
+PAPER_CONTROLLERS = ("pid", "smc", "ftc", "sosmc_ftdo")
 
 
 def parse_set(items, source="--set"):
@@ -171,14 +174,14 @@ def cmd_reproduce(args):
     cases = {"case1": CONFIGS / "case1.toml", "case2": CONFIGS / "case2.toml"}
     overrides = parse_set(args.set)
     for path in cases.values():  # validate before anything compiles
-        for c in CONTROLLERS:
+        for c in PAPER_CONTROLLERS:
             _config.load_config(path, dict(overrides, **{"pitch.controller": c}))
     out = _io.prepare_out_dir(out, overwrite=args.overwrite)
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}
     for case, path in cases.items():
-        results, params = run_controllers(path, list(CONTROLLERS), overrides)
+        results, params = run_controllers(path, list(PAPER_CONTROLLERS), overrides)
         sub = out / case
         sub.mkdir(exist_ok=True)
         metrics, traces = _write_run(sub, results, params, f"Paper {case}")
@@ -198,7 +201,7 @@ def cmd_reproduce(args):
             out / f"fig{fi}.png",
         )  # fmt: skip
         clean, _ = run_controllers(
-            path, list(CONTROLLERS), dict(overrides, **{"noise.gyro_std_deg_s": 0.0})
+            path, list(PAPER_CONTROLLERS), dict(overrides, **{"noise.gyro_std_deg_s": 0.0})
         )
         noise_free[case] = _floats({c: r.metrics for c, r in clean.items()})
         # Observer with Table I's L against an L that bounds d's second derivative.
@@ -229,7 +232,7 @@ def cmd_reproduce(args):
 
 def register_simulate(sub):
     p = sub.add_parser(
-        "simulate", help="run one scenario config for one controller or all four",
+        "simulate", help="run one scenario config for one controller or every registered one",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )  # fmt: skip
     p.add_argument("config", help="scenario TOML, e.g. configs/case2.toml")

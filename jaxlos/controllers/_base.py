@@ -5,8 +5,8 @@ A controller is a module-level pure function
 ``iq_cmd`` is already saturated to ``meas.iq_max`` (the shared command limit).
 """
 
-from dataclasses import dataclass, field
-from typing import Any, Callable, NamedTuple
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -42,14 +42,39 @@ class RateMeasurement:
         return self.rate_ref - self.rate
 
 
-class Controller(NamedTuple):
-    """Registry entry: gain type, Table I defaults, init and step."""
+@dataclass(frozen=True)
+class Controller:
+    """Registry entry: everything the loop, the config reader, the sweeps and the figures
+    know about a rate controller, so that adding one touches no other module.
+
+    ``gains`` is a pytree dataclass with one field per gain and ``defaults`` the value of
+    each (Table I for the paper's four). ``init(gains, dtype) -> state`` and
+    ``step(gains, state, meas) -> (iq_cmd, state)``. With ``has_observer`` the state has a
+    ``d_hat`` property (the disturbance estimate), which the metrics and figures report.
+    ``label`` names it in figures and tables (default: its registry name); ``color`` is a
+    matplotlib colour (default: one from `FALLBACK_COLORS`). Gains in ``may_be_zero`` may
+    be 0 in a config; the others must be positive.
+    """
 
     gains: type
     defaults: dict
     init: Callable
     step: Callable
     has_observer: bool = False
+    label: str | None = None
+    color: str | None = None
+    may_be_zero: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        names = [f.name for f in fields(self.gains)] if is_dataclass(self.gains) else None
+        if names is not None and sorted(names) != sorted(self.defaults):
+            raise ValueError(
+                f"Controller: defaults {sorted(self.defaults)} must name exactly the fields "
+                f"of {self.gains.__name__} {sorted(names)}"
+            )
+        unknown = set(self.may_be_zero) - set(self.defaults)
+        if unknown:
+            raise ValueError(f"Controller: may_be_zero names no gain: {sorted(unknown)}")
 
 
 def integrate_conditionally(meas: RateMeasurement, integral, increment, raw_cmd):

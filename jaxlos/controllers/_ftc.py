@@ -34,4 +34,4 @@ def step(gains: FTCGains, state: FTCState, meas):
     return saturate(raw, meas.iq_max), state
 
 
-FTC = Controller(FTCGains, dict(k1=120.0, k2=10.0), init, step)
+FTC = Controller(FTCGains, dict(k1=120.0, k2=10.0), init, step, label="FTC", color="tab:green")

@@ -38,4 +38,12 @@ def step(gains: PIDGains, state: PIDState, meas):
     return cmd, PIDState(integral, s, jnp.ones_like(state.primed))
 
 
-PID = Controller(PIDGains, dict(kp=120.0, ki=4.5, kd=0.0), init, step)
+PID = Controller(
+    PIDGains,
+    dict(kp=120.0, ki=4.5, kd=0.0),
+    init,
+    step,
+    label="PID",
+    color="tab:blue",
+    may_be_zero=("kd",),
+)

@@ -33,4 +33,6 @@ def step(gains: SMCGains, state: SMCState, meas):
     return saturate(raw, meas.iq_max), state
 
 
-SMC = Controller(SMCGains, dict(L=120.0, eta=1.5, epsilon=0.1), init, step)
+SMC = Controller(
+    SMCGains, dict(L=120.0, eta=1.5, epsilon=0.1), init, step, label="SMC", color="tab:orange"
+)

@@ -65,4 +65,6 @@ SOSMC_FTDO = Controller(
     init,
     step,
     has_observer=True,
+    label="SOSMC+FTDO",
+    color="tab:red",
 )

@@ -18,9 +18,8 @@ from matplotlib.patches import Patch  # noqa: E402
 
 from .. import _io  # noqa: E402
 from .._metrics import METRICS  # noqa: E402
+from ..controllers import color_of, label_of  # noqa: E402
 
-LABELS = {"pid": "PID", "smc": "SMC", "ftc": "FTC", "sosmc_ftdo": "SOSMC+FTDO"}
-COLORS = {"pid": "tab:blue", "smc": "tab:orange", "ftc": "tab:green", "sosmc_ftdo": "tab:red"}
 DIVERGED = "0.8"
 REDUCE = {"mean": np.mean, "median": np.median, "max": np.max, "min": np.min}
 
@@ -54,10 +53,6 @@ def metric_label(name: str) -> str:
     metric = name.rpartition(".")[2]
     unit, what = METRICS[metric]
     return f"{what} [{unit}]" if unit else what
-
-
-def _name(c):
-    return LABELS.get(c, c)
 
 
 def _edges(values, log):
@@ -147,7 +142,7 @@ def heatmap(spec, variants, table, metric, xa, ya, path):
         mesh = ax.pcolormesh(xe, ye, vals, cmap=cmap, norm=norm, shading="flat")
         bad = int(np.sum(~np.isfinite(m[i])))
         ax.set_title(
-            _name(controllers[i]) + (f" ({bad} cells diverged)" if bad else ""), fontsize=9
+            label_of(controllers[i]) + (f" ({bad} cells diverged)" if bad else ""), fontsize=9
         )
         ax.set_xscale("log" if _is_log(xa) else "linear")
         ax.set_yscale("log" if _is_log(ya) else "linear")
@@ -180,7 +175,7 @@ def winmap(spec, variants, table, metric, xa, ya, path):
     m = np.where(np.isnan(m), np.inf, m)[:, xs][:, :, ys]
     best = np.argmin(m, axis=0)
     best = np.where(np.all(~np.isfinite(m), axis=0), len(controllers), best)
-    colors = [COLORS.get(c, f"C{i}") for i, c in enumerate(controllers)] + [DIVERGED]
+    colors = [color_of(c) for c in controllers] + [DIVERGED]
     xe, ye = _edges(xa.values[xs], _is_log(xa)), _edges(ya.values[ys], _is_log(ya))
     fig, ax = plt.subplots(figsize=(7.0, 4.6))
     ax.pcolormesh(
@@ -200,7 +195,7 @@ def winmap(spec, variants, table, metric, xa, ya, path):
     _ticks(ax, xa, ya)
     cells = best.size
     handles = [
-        Patch(color=colors[i], label=f"{_name(c)} ({100 * np.mean(best == i):.0f}% of cells)")
+        Patch(color=colors[i], label=f"{label_of(c)} ({100 * np.mean(best == i):.0f}% of cells)")
         for i, c in enumerate(controllers)
     ]
     if np.any(best == len(controllers)):
@@ -242,11 +237,11 @@ def curves(spec, variants, table, metric, xa, path):
         v = m[k][order]
         if np.all(np.isnan(v)):
             continue
-        color = COLORS.get(c, f"C{k}")
+        color = color_of(c)
         with np.errstate(invalid="ignore"):
             mid = REDUCE[spec.plot.reduce](v, axis=1)
         ok = np.isfinite(mid)
-        ax.plot(x[ok], mid[ok], "o-", ms=3, color=color, label=_name(c))
+        ax.plot(x[ok], mid[ok], "o-", ms=3, color=color, label=label_of(c))
         if v.shape[1] > 1:
             vf = np.where(np.isfinite(v), v, np.nan)
             lo, hi = np.nanpercentile(vf, 10, axis=1), np.nanpercentile(vf, 90, axis=1)
@@ -284,7 +279,7 @@ def distribution(spec, variants, table, metric, path):
     controllers = list(dict.fromkeys(table["controller"].tolist()))
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     finite_all = []
-    for k, c in enumerate(controllers):
+    for c in controllers:
         sel = table["controller"] == c
         v = np.asarray(table[metric], float)[sel]
         div = np.asarray(table["diverged"], bool)[sel]
@@ -293,8 +288,8 @@ def distribution(spec, variants, table, metric, path):
             continue
         finite_all.append(v)
         frac = np.arange(1, v.size + 1) / sel.sum()
-        label = f"{_name(c)} ({div.sum()} diverged)" if div.any() else _name(c)
-        ax.step(v, frac, where="post", color=COLORS.get(c, f"C{k}"), label=label)
+        label = f"{label_of(c)} ({div.sum()} diverged)" if div.any() else label_of(c)
+        ax.step(v, frac, where="post", color=color_of(c), label=label)
     if finite_all and spec.plot.log_color and all(np.all(v > 0) for v in finite_all):
         ax.set_xscale("log")
     ax.set_xlabel(metric_label(metric), fontsize=8)
