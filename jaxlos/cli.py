@@ -33,6 +33,20 @@ def fast_xla_flags(environ) -> str:
     return " ".join([flags, *added]).strip()
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every subcommand's help: ``(default: X)`` after an option's help, unless the help
+    already says its default or there is none to say (None, or a flag's False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "default" in text or d is None or d is False or d is argparse.SUPPRESS:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxlos",

@@ -1,6 +1,5 @@
 """``jaxlos simulate`` and ``jaxlos reproduce``: one scenario, or the paper's Cases 1-2."""
 
-import argparse
 import time
 import tomllib
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
+from .cli import HelpFormatter
 from .controllers import CONTROLLERS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -233,14 +233,14 @@ def cmd_reproduce(args):
 def register_simulate(sub):
     p = sub.add_parser(
         "simulate", help="run one scenario config for one controller or every registered one",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )  # fmt: skip
     p.add_argument("config", help="scenario TOML, e.g. configs/case2.toml")
     p.add_argument(
         "--controller", choices=[*CONTROLLERS, "all"],
-        help="rate controller on every axis (default: the config's)",
+        help="rate controller on every axis, or all of them (default: the config's)",
     )  # fmt: skip
-    p.add_argument("--out", help="output folder (default runs/simulate/<config name>)")
+    p.add_argument("--out", help="output folder (default: runs/simulate/<config name>)")
     p.add_argument("--overwrite", action="store_true", help="replace files in an existing --out")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a config value, e.g. --set noise.gyro_std_deg_s=0")  # fmt: skip
@@ -251,7 +251,7 @@ def register_simulate(sub):
 def register_reproduce(sub):
     p = sub.add_parser(
         "reproduce", help="all four controllers on the paper's Cases 1 and 2: Figs. 2-7 + table",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )  # fmt: skip
     p.add_argument("--out", default="runs/reproduce", help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace files in an existing --out")

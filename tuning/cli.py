@@ -2,7 +2,7 @@
 
 Registered through the ``jaxlos.commands`` entry point (jaxlos never imports tuning)."""
 
-import argparse
+from jaxlos.cli import HelpFormatter
 
 from ._job import DEFAULT_JOB, load_job
 
@@ -14,7 +14,7 @@ def register(subparsers):
         description="Tune a controller's gains by gradient descent through the smoothed "
         "simulator (or CMA-ES), robustly over training variants of the job's scenarios; "
         "report initial vs tuned gains on a held-out set, on the exact model.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("job", nargs="?", default=None,
                    help=f"tuning job TOML (default: {DEFAULT_JOB.name} in configs/)")  # fmt: skip

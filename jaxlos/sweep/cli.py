@@ -1,8 +1,9 @@
 """``jaxlos sweep SPEC [--out DIR] [--resume] [--overwrite]``."""
 
-import argparse
 import json
 from pathlib import Path
+
+from ..cli import HelpFormatter
 
 
 def cmd_sweep(args):
@@ -44,10 +45,10 @@ def register(sub):
     p = sub.add_parser(
         "sweep",
         help="robustness sweep: grids / Monte Carlo over config keys, maps per controller",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("spec", help="sweep spec TOML, e.g. configs/sweep_load.toml")
-    p.add_argument("--out", help="output folder (default runs/<spec name>)")
+    p.add_argument("--out", help="output folder (default: runs/<spec name>)")
     p.add_argument(
         "--resume",
         action="store_true",
