@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 from jaxlos._io import atomic_write  # noqa: E402
 
 DEG = 180.0 / np.pi
-STYLE = {"initial": dict(color="tab:gray", label="initial (Table I)"),
+STYLE = {"initial": dict(color="tab:gray", label="initial gains"),
          "tuned": dict(color="tab:red", label="tuned")}  # fmt: skip
 
 

@@ -2,7 +2,7 @@
 
 The held-out numbers come from `jaxlos.simulate_batch` itself (not the tuner's rollout),
 with every smoothing width set to 0: the exact, discontinuous model a user simulates.
-Initial and tuned gains, and the other controllers at their Table I gains, run on the
+Initial and tuned gains, and the other controllers at their default gains, run on the
 same held-out variants; the objective is normalised by the initial gains' held-out means.
 """
 
@@ -247,10 +247,10 @@ def _markdown(job, report) -> str:
         f"scenario, horizon {h['horizon_s']:g} s, evaluated on the **exact model** (eps = 0) "
         f"with `jaxlos.simulate_batch` in {h['dtype']}.", "",
         "## Verdict", "",
-        f"- Held-out objective, initial (Table I) {obj[INITIAL]:.4g} -> tuned {obj[TUNED]:.4g}: "
+        f"- Held-out objective, initial {obj[INITIAL]:.4g} -> tuned {obj[TUNED]:.4g}: "
         f"**{100 * v['reduction']:.1f}% lower** (target >= 50%: "
         f"{'met' if v['halved'] else 'not met'}).",
-        f"- Tuned {job.controller} keeps its lead over the others at Table I gains: "
+        f"- Tuned {job.controller} keeps its lead over the others at their default gains: "
         f"**{'yes' if v['keeps_lead'] else 'no'}** ("
         + ", ".join(f"{k} {obj[k]:.4g}" for k in job.compare) + ").",
         "",
