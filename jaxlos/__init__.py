@@ -5,10 +5,13 @@ from importlib.metadata import PackageNotFoundError, version
 from . import controllers as controllers
 from . import sweep as sweep
 from ._config import ConfigError as ConfigError
+from ._config import ConfigReader as ConfigReader
 from ._config import load_config as load_config
 from ._config import merge as merge
 from ._config import params_from_dict as params_from_dict
 from ._config import read_toml as read_toml
+from ._config import set_key as set_key
+from ._config import split_key as split_key
 from ._devices import map_variants as map_variants
 from ._devices import spread as spread
 from ._gimbal import gimbal_rates as gimbal_rates

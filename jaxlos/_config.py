@@ -8,6 +8,7 @@ value per variant): the sweep machinery builds whole batches through this one lo
 
 import copy
 import math
+import re
 import tomllib
 import warnings
 from pathlib import Path
@@ -28,6 +29,7 @@ J_K_NOMINAL = [[0.12, 0.0, 0.0], [0.0, 0.10, 0.0], [0.0, 0.0, 0.15]]
 ZERO3 = [[0.0] * 3 for _ in range(3)]
 MOTOR = dict(Rs=1.52, L=0.004, n_p=4.0, phi=0.0931, Udc=200.0, iq_max=5.0)
 FRICTION = 7.403e-5  # B2, N m s / rad; B1 taken equal
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
 
 class ConfigError(ValueError):
@@ -113,6 +115,9 @@ class _Reader:
             raise self.error(unknown[0], f"no such key here (known keys: {known})")
 
 
+# The reader's public name: `tuning` reads its job files with it.
+ConfigReader = _Reader
+
 def _is_numeric(value):
     if isinstance(value, (int, float, np.integer, np.floating)):
         return True
@@ -149,7 +154,7 @@ def _signal(r: _Reader, name, default_const=0.0, scale=1.0) -> _signals.Signal:
         if not isinstance(items, list):
             raise s.error(kind, "a list of tables", items)
         for i, item in enumerate(items):
-            t = _Reader(r.source, item, f"{s.key(kind)}[{i}].")
+            t = _Reader(r.source, item, f"{s.key(kind)}.{i}.")
             if kind == "steps":
                 rows.append(
                     (t.number("amp") * scale, t.number("t0", 0.0, nonnegative=True),
@@ -303,21 +308,75 @@ def read_toml(path) -> dict:
         raise ConfigError(path, "<file>", f"a readable TOML file ({e})") from None
 
 
-def merge(table: dict, overrides: dict) -> dict:
-    """Deep-merge ``overrides`` (nested dicts or dotted keys) into a copy of ``table``.
+def split_key(key, source="<overrides>", where=None) -> list:
+    """``"pitch.load_torque.sines.0.amp"`` -> ``["pitch", "load_torque", "sines", 0, "amp"]``.
+
+    The one key syntax of scenario overrides, ``--set``, sweep specs and tuning jobs:
+    names joined by dots, a whole number picking an item of a list (no brackets, so a key
+    needs no quoting in a shell)."""
+    where = key if where is None else where
+    example = "a dotted config key such as 'pitch.load_torque.sines.0.amp'"
+    if not isinstance(key, str) or not key:
+        raise ConfigError(source, where, example, key)
+    parts = []
+    for part in key.split("."):
+        if part.isdigit() and parts:
+            parts.append(int(part))
+        elif _NAME.match(part):
+            parts.append(part)
+        else:
+            dotted = re.sub(r"\[(\d+)\]", r".\1", key)
+            hint = f" (list items by number: '{dotted}')" if dotted != key else ""
+            raise ConfigError(source, where, example + hint, key)
+    return parts
+
+
+def set_key(table: dict, key: str, value, source="<overrides>", where=None, merge_tables=False):
+    """Set ``key`` (see `split_key`) in ``table`` in place. Missing tables are created (the
+    loader then rejects names it does not know); a list item must exist. With
+    ``merge_tables``, a table value is merged into a table already there."""
+    where = key if where is None else where
+    parts = split_key(key, source, where)
+    node, path = table, ""
+    for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(node, list):
+            if not isinstance(part, int) or part >= len(node):
+                raise ConfigError(
+                    source, where,
+                    f"a key of the config: '{path}' is a list of {len(node)} entries, so "
+                    f"index {part} in '{key}' does not exist",
+                    key,
+                )  # fmt: skip
+        elif not isinstance(node, dict) or isinstance(part, int):
+            kind = "a table" if isinstance(node, dict) else "not a table"
+            raise ConfigError(
+                source, where, f"a key of the config: '{path}' is {kind}, not a list", key
+            )
+        elif not last and part not in node:
+            node[part] = {}
+        if last:
+            if merge_tables and isinstance(value, dict):
+                old = node[part] if isinstance(node, list) or part in node else None
+                if not isinstance(old, dict):
+                    node[part] = old = {}
+                for k, v in value.items():
+                    set_key(old, k, v, source, f"{where}.{k}", merge_tables=True)
+            else:
+                node[part] = value
+        else:
+            node = node[part]
+        path += ("." if path else "") + str(part)
+
+
+def merge(table: dict, overrides: dict, source="<overrides>") -> dict:
+    """Deep-merge ``overrides`` (nested tables or dotted keys, see `split_key`) into a copy
+    of ``table``.
 
     Neither input is modified, nor shares a list or table with the result."""
     out = copy.deepcopy(table)
     for key, value in overrides.items():
-        head, _, rest = key.partition(".")
-        if rest:
-            value, key = {rest: value}, head
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge(out[key], value)
-        elif isinstance(value, dict):
-            out[key] = merge({}, value)
-        else:
-            out[key] = copy.deepcopy(value)
+        set_key(out, key, copy.deepcopy(value), source, merge_tables=True)
     return out
 
 
@@ -331,5 +390,5 @@ def load_config(path, overrides: dict | None = None) -> Params:
     """
     table = read_toml(path)
     if overrides:
-        table = merge(table, overrides)
+        table = merge(table, overrides, source=path)
     return params_from_dict(table, source=path)

@@ -123,7 +123,7 @@ UNKNOWN = [
     ("[pich]\ncontroller = 'pid'\n", "pich", "no such key"),
     ("[pitch.gains]\nkp = 1.0\n", "pitch.gains.kp", "a gain of this controller"),
     ("[base]\nq_deg_s = { sines = [{ amp = 1, freq_hz = 1, phase = 0 }] }\n",
-     "base.q_deg_s.sines[0].phase", "no such key"),
+     "base.q_deg_s.sines.0.phase", "no such key"),
     ("[motor]\nKt = 0.5\n", "motor.Kt", "no such key"),
 ]  # fmt: skip
 
@@ -159,10 +159,10 @@ def test_wrong_type(expect_error, text, key, expected):
 
 
 MISSING = [
-    ("[pitch]\nload_torque = { steps = [{ t0 = 0.5 }] }\n", "pitch.load_torque.steps[0].amp"),
-    ("[base]\nq_deg_s = { sines = [{ amp = 25.0 }] }\n", "base.q_deg_s.sines[0].freq_hz"),
+    ("[pitch]\nload_torque = { steps = [{ t0 = 0.5 }] }\n", "pitch.load_torque.steps.0.amp"),
+    ("[base]\nq_deg_s = { sines = [{ amp = 25.0 }] }\n", "base.q_deg_s.sines.0.freq_hz"),
     ("[yaw]\nprescribed_rate_deg_s = { steps = [{ amp = 15.0 }, { t0 = 2.0 }] }\n",
-     "yaw.prescribed_rate_deg_s.steps[1].amp"),
+     "yaw.prescribed_rate_deg_s.steps.1.amp"),
 ]  # fmt: skip
 
 
