@@ -41,3 +41,14 @@ try:
     __version__ = version("jaxlos")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0"
+from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
+from ._variants import Chunk as Chunk
+from ._variants import Draw as Draw
+from ._variants import Group as Group
+from ._variants import chunk_size as chunk_size
+from ._variants import draw_values as draw_values
+from ._variants import group_by_structure as group_by_structure
+from ._variants import load_batch as load_batch
+from ._variants import parse_draw as parse_draw
+from ._variants import plan_chunks as plan_chunks
+from ._variants import split_chunks as split_chunks

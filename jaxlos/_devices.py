@@ -65,15 +65,15 @@ def multi_output_fusion() -> bool:
 
 def chunk_size(size: int) -> int:
     """Variants per pass of the loop for a batch of ``size`` (``size``: one pass): as few
-    passes as keep each at most `CHUNK_PER_DEVICE` per device, of equal size rounded up
-    to a multiple of the device count (so at most a few padded variants)."""
+    passes as keep each at most `CHUNK_PER_DEVICE` per device, balanced by the variants
+    layer's planner (`jaxlos.chunk_size`: a multiple of the device count)."""
+    from ._variants import chunk_size as balanced
+
     n_dev = jax.device_count()
     target = CHUNK_PER_DEVICE * n_dev
     if not loops_are_one_kernel() or size < MIN_PASSES * target:
         return size
-    passes = -(-size // target)
-    per_pass = -(-size // passes)
-    return -(-per_pass // n_dev) * n_dev
+    return balanced(size, target, n_dev)
 
 
 def map_variants(fn, tree, in_axes=0):

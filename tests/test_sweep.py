@@ -188,16 +188,16 @@ def test_divergence_flagged_others_unaffected(tmp_path):
 
 def test_draw_variants_and_run_batch():
     draws = {
-        "plant.inertia_scale": ("log_uniform", 0.5, 2.0),
+        "plant.inertia_scale": {"dist": "log_uniform", "low": 0.5, "high": 2.0},
         "pitch.load_torque.const": {"dist": "normal", "mean": 0.35, "std": 0.05},
     }
-    values = sweep.draw_values(draws, 4, seed=7)
+    values = jaxlos.draw_values(draws, 4, seed=7)
     assert np.all((values["plant.inertia_scale"] >= 0.5) & (values["plant.inertia_scale"] <= 2))
     np.testing.assert_array_equal(
         values["pitch.load_torque.const"],
-        sweep.draw_values(draws, 4, seed=7)["pitch.load_torque.const"],
+        jaxlos.draw_values(draws, 4, seed=7)["pitch.load_torque.const"],
     )
-    params = sweep.draw_variants(CASE2, draws, 4, seed=7, overrides=BASE)
+    params = jaxlos.load_batch(CASE2, values, overrides=BASE)
     np.testing.assert_array_equal(params.plant.inertia_scale, values["plant.inertia_scale"])
     assert np.shape(params.plant.J_A_nominal) == (4, 3, 3)
     # the two drawn leaves vary, every other leaf is passed once for the whole batch
@@ -232,7 +232,9 @@ def test_structural_axis_groups():
         )
     )
     v = sweep.build_variants(spec)
-    assert [(g.controller, g.fixed.get("sim.rate_loop_hz"), len(g.rows)) for g in v.groups] == [
+    groups = [(g.params.pitch.controller, g.fixed.get("sim.rate_loop_hz"), len(g.rows))
+              for g in v.groups]  # fmt: skip
+    assert groups == [
         ("sosmc_ftdo", 10000.0, 3),
         ("sosmc_ftdo", 5000.0, 3),
         ("pid", 10000.0, 3),

@@ -6,6 +6,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import jaxlos
 
 from jaxlos import ConfigError, sweep
 from jaxlos.sweep import _run
@@ -52,7 +53,7 @@ def test_axis_key_not_in_schema(tmp_path):
         key = "plant.inertia_scalee"
         values = [1.0, 2.0]
         """,
-        "grid[0].key",
+        "grid.0.key",
         ["plant.inertia_scalee", "no such key"],
     )
     assert "inertia_scale" in msg  # the known keys are listed
@@ -63,18 +64,18 @@ def test_axis_key_not_in_schema(tmp_path):
         key = "pitch.gains.kp"
         values = [1.0, 2.0]
         """,
-        "grid[0].key",
+        "grid.0.key",
         ["pitch.gains.kp", "a gain of this controller"],
     )
     expect(
         tmp_path,
         """
         [[grid]]
-        key = "pitch.load_torque.sines[3].amp"
+        key = "pitch.load_torque.sines.3.amp"
         values = [1.0, 2.0]
         """,
-        "grid[0].key",
-        ["has 1 entries", "[3]"],
+        "grid.0.key",
+        ["list of 1 entries", "index 3"],
     )
     expect(
         tmp_path,
@@ -83,7 +84,7 @@ def test_axis_key_not_in_schema(tmp_path):
         key = "name"
         values = [1.0]
         """,
-        "grid[0].key",
+        "grid.0.key",
         ["config section"],
     )
 
@@ -96,7 +97,7 @@ def test_empty_axis(tmp_path):
         key = "plant.inertia_scale"
         values = []
         """,
-        "grid[0] (plant.inertia_scale).values",
+        "grid.0 (plant.inertia_scale).values",
         ["empty axis"],
     )
     expect(
@@ -108,7 +109,7 @@ def test_empty_axis(tmp_path):
         stop = 2.0
         num = 0
         """,
-        "grid[0] (plant.inertia_scale).num",
+        "grid.0 (plant.inertia_scale).num",
         ["empty axis"],
     )
 
@@ -124,7 +125,7 @@ def test_log_axis_nonpositive_bound(tmp_path):
         num = 4
         spacing = "log"
         """,
-        "grid[0] (pitch.gains.k1).start",
+        "grid.0 (pitch.gains.k1).start",
         ["> 0 on a log axis"],
     )
 
@@ -141,7 +142,7 @@ def test_unknown_distribution(tmp_path):
         low = 1.0
         high = 2.0
         """,
-        "monte_carlo.draw[0].dist",
+        "monte_carlo.draw.0.dist",
         ["'uniform'", "'normal'", "'log_uniform'", "cauchy"],
     )
 
@@ -168,7 +169,7 @@ def test_values_the_config_rejects(tmp_path):
         key = "pitch.gains.k1"
         values = [100.0, -1.0]
         """,
-        "grid[0] (pitch.gains.k1)",
+        "grid.0 (pitch.gains.k1)",
         ["pitch.gains.k1", "> 0"],
     )
     expect(
@@ -182,7 +183,7 @@ def test_values_the_config_rejects(tmp_path):
         low = 0.015
         high = 0.03
         """,
-        "monte_carlo.draw[0].key",
+        "monte_carlo.draw.0.key",
         ["[[grid]] axis"],
     )
 
@@ -236,4 +237,4 @@ def test_spec_keys_checked(tmp_path):
     with pytest.raises(ConfigError, match="x"):
         sweep.spec_from_dict(dict(config=str(CASE2), plot=dict(x="plant.inertia_scale")))
     with pytest.raises(ConfigError, match="horizon"):
-        sweep.batch_params(CASE2, {"sim.horizon": [0.1, 0.2]})
+        jaxlos.load_batch(CASE2, {"sim.horizon": [0.1, 0.2]})

@@ -96,14 +96,14 @@ def test_heldout_identical_to_training(tmp_path):
         table["heldout"].update(seed=0, widen=1.0)  # the training seed and ranges
 
     e = load_error(tmp_path, same)
-    assert e.key == "scenario[0].heldout" and "different from the training" in str(e)
+    assert e.key == "scenario.0.heldout" and "different from the training" in str(e)
 
 
 def test_unknown_metric_and_structure_range(tmp_path):
     e = load_error(tmp_path, _set("objective", "terms", value={"rms_err": 1.0}))
     assert e.key == "objective.terms.rms_err"
     e = load_error(tmp_path, _set("scenario", "0", "train", "sim.horizon", value=[0.1, 0.2]))
-    assert e.key == "scenario[0].train.sim.horizon" and "structure" in str(e)
+    assert e.key == "scenario.0.train.sim.horizon" and "structure" in str(e)
 
 
 def test_range_on_a_missing_list_item_or_key(tmp_path):

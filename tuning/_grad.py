@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import map_variants
+from jaxlos import chunk_size, map_variants, split_chunks
 
 from ._objective import objective_and_cotangent, objective_batch
 from ._rollout import rollout
@@ -148,7 +148,8 @@ class Evaluator:
     # -- compiled kernels, chunked ------------------------------------------------------
 
     def _kernel(self, kind, gi, make_args, n_rows, extra=()):
-        """``(compiled, chunk)`` for group ``gi``: the largest chunk within the budget."""
+        """``(compiled, chunk)`` for group ``gi``: the largest balanced chunk
+        (`jaxlos.chunk_size`) whose compiled footprint fits the budget."""
         key = (kind, gi, extra)
         if key in self._cache:
             return self._cache[key]
@@ -161,16 +162,16 @@ class Evaluator:
             need = _footprint(compiled)
             if need is None or need <= self.budget or chunk == 1:
                 break
-            chunk = max(1, min(chunk - 1, int(chunk * self.budget / need)))
+            chunk = min(chunk - 1, chunk_size(n_rows, max(1, int(chunk * self.budget / need))))
         self.memory[(kind, gi)] = need
         self._cache[key] = (compiled, chunk)
         return compiled, chunk
 
     def _chunks(self, gi, chunk):
         B = self.vset.groups[gi].size
-        for start in range(0, B, chunk):
-            rows = np.minimum(np.arange(start, start + chunk), B - 1)  # pad with the last row
-            yield rows, min(chunk, B - start)
+        for c in split_chunks(B, chunk):
+            rows = np.minimum(np.arange(c.lo, c.lo + c.size), B - 1)  # pad with the last row
+            yield rows, c.hi - c.lo
 
     @staticmethod
     def _rows(tree, rows):

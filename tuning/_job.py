@@ -7,15 +7,14 @@ raised here, before any scenario is built or anything compiles. See
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import jax
-import numpy as np
 
-from jaxlos import METRICS, ConfigError, read_toml
-from jaxlos._config import _Reader
+import jaxlos
+from jaxlos import METRICS, STRUCTURAL_KEYS, ConfigError, parse_draw, read_toml, split_key
+from jaxlos import ConfigReader as _Reader
 from jaxlos.controllers import CONTROLLERS, stw
 
 # The repository's configs/ folder (an editable install runs from the clone).
@@ -26,14 +25,6 @@ AGGREGATES = ("mean", "cvar", "smooth_max")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
 EPS_SCHEDULES = ("geometric", "linear", "constant")
-DISTS = ("uniform", "loguniform", "integers")
-# Keys that set the structure of the compiled program: a range over them would need one
-# compile per value, so they cannot be drawn per variant.
-STRUCTURE_KEYS = (
-    "sim.mode", "sim.horizon", "sim.current_loop_hz", "sim.rate_loop_hz", "sim.substeps",
-    "sim.delay_samples", "sim.anti_windup", "motor.voltage_limit", "pitch.controller",
-    "yaw.controller",
-)  # fmt: skip
 # Metrics an objective may weigh: everything but the divergence flag. Settling and
 # observer-convergence times are piecewise constant in the gains (zero gradient); they
 # still count for CMA-ES and in the report.
@@ -123,32 +114,6 @@ class CMAES:
 
 
 @dataclass(frozen=True)
-class Draw:
-    low: float
-    high: float
-    dist: str
-
-    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        if self.dist == "integers":
-            return rng.integers(int(self.low), int(self.high), size=n).astype(np.int64)
-        if self.dist == "loguniform":
-            return np.exp(rng.uniform(np.log(self.low), np.log(self.high), size=n))
-        return rng.uniform(self.low, self.high, size=n)
-
-    def widened(self, factor: float) -> "Draw":
-        """The same interval stretched ``factor`` times about its centre (in log space for
-        log-uniform draws; a non-negative range stays non-negative; integers unchanged)."""
-        if self.dist == "integers" or factor == 1.0:
-            return self
-        if self.dist == "loguniform":
-            c, h = 0.5 * math.log(self.high * self.low), 0.5 * math.log(self.high / self.low)
-            return Draw(math.exp(c - factor * h), math.exp(c + factor * h), self.dist)
-        c, h = 0.5 * (self.high + self.low), 0.5 * (self.high - self.low)
-        low = c - factor * h
-        return Draw(max(low, 0.0) if self.low >= 0 else low, c + factor * h, self.dist)
-
-
-@dataclass(frozen=True)
 class SetSpec:
     """A scenario-variant set (training or held-out)."""
 
@@ -166,8 +131,8 @@ class Scenario:
     config: Path
     weight: float
     overrides: dict
-    train: dict  # key -> Draw
-    heldout: dict  # key -> Draw
+    train: dict  # key -> jaxlos.Draw
+    heldout: dict  # key -> jaxlos.Draw
     eps_scale: float  # this scenario's smoothing width = eps_scale * the schedule's
     window: int  # rate-loop samples a tangent is followed here (gradient.window by default)
 
@@ -411,26 +376,17 @@ def _set(root: _Reader, name, seed, variants, horizon) -> SetSpec:
     s.done()
     return out
 
+    """``key -> jaxlos.Draw``: ``"plant.inertia_scale" = [0.85, 1.15]`` (uniform) or a
+    table ``{ dist = "log_uniform", low, high }`` (the schema of sweep specs' draws)."""
 
 def _draws(r: _Reader) -> dict:
     out = {}
     for key, spec in r.table.items():
         r.used.add(key)
-        if key in STRUCTURE_KEYS:
+        split_key(key, r.source, r.key(key))
+        if key in STRUCTURAL_KEYS:
             raise r.error(key, "a numeric key (structure keys cannot vary within a batch)", spec)
-        if isinstance(spec, list):
-            spec = {"low": spec[0], "high": spec[1]} if len(spec) == 2 else spec
-        if not isinstance(spec, dict):
-            raise r.error(key, "[low, high] or { low, high, dist }", spec)
-        d = _Reader(r.source, spec, r.key(key) + ".")
-        dist = d.string("dist", "uniform", DISTS)
-        low, high = float(d.number("low")), float(d.number("high"))
-        d.done()
-        if not low < high:
-            raise r.error(key, "low < high", [low, high])
-        if dist == "loguniform" and low <= 0:
-            raise r.error(key, "low > 0 for a log-uniform draw", low)
-        out[key] = Draw(low, high, dist)
+        out[key] = parse_draw(key, spec, r.source, r.key(key))
     return out
 
 
@@ -440,7 +396,7 @@ def _scenarios(root: _Reader, source: Path, widen: float, window: int) -> tuple:
         raise root.error("scenario", "one or more [[scenario]] tables")
     out, names = [], set()
     for i, item in enumerate(items):
-        r = _Reader(source, item, f"scenario[{i}].")
+        r = _Reader(source, item, f"scenario.{i}.")
         config = r.raw("config")
         if not isinstance(config, str):
             raise r.error("config", "a scenario TOML path (relative to the job or configs/)")

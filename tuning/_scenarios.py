@@ -1,42 +1,39 @@
-"""Scenario-variant sets (training, held-out) built through jaxlos' one loader.
+"""Scenario-variant sets (training, held-out) built through jaxlos' variants layer.
 
-Each scenario's values are drawn with numpy from the job's ranges, written at their keys
-into the raw TOML table as arrays (one value per variant), and loaded with
-`jaxlos.params_from_dict` + `jaxlos.batch`. Scenarios whose compiled structure agrees
-(mode, sample rates, delay, controller, ...) are merged into one batch, their signals
-padded with zero-amplitude terms to a common length, so Case 1 and Case 2 share one
-compile; each group remembers which rows belong to which scenario.
+Each scenario's values are drawn with numpy from the job's ranges (`jaxlos.Draw`) and
+loaded as one batch by `jaxlos.load_batch`. Scenarios whose compiled structure agrees
+(mode, sample rates, delay, controller, ...) are merged by `jaxlos.group_by_structure`
+(signals padded with zero-amplitude terms to a common length), so Case 1 and Case 2
+share one compile; each group remembers which rows belong to which scenario.
 """
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import ConfigError, Signal, batch, cast, merge, params_from_dict, read_toml
+from jaxlos import ConfigError, Group, cast, group_by_structure, load_batch, merge, read_toml
+from jaxlos import set_key as set_path
 
 
 @dataclass(frozen=True)
-class Group:
-    """One compiled structure: a batch of variants from one or more scenarios."""
+class ScenarioGroup(Group):
+    """A `jaxlos.Group` whose members are scenarios, with what the objective weighs them
+    by (a group's scenarios share the window: it is compiled in)."""
 
-    params: object  # Params, every leaf with a leading batch axis
-    scenarios: tuple  # names, in row order
-    slices: tuple  # (start, stop) rows per scenario
-    weights: tuple  # scenario weights of the objective
-    steps_per_variant: int  # current-loop periods simulated per variant
-    eps_scale: np.ndarray  # (B,) each row's smoothing width per unit of the schedule's
-    window: int  # truncated-sensitivity window of the group's scenarios
+    weights: tuple = ()  # scenario weights of the objective
+    eps_scale: np.ndarray | None = None  # (B,) each row's smoothing width per unit of eps
+    window: int = 0  # truncated-sensitivity window of the group's scenarios
 
     @property
-    def size(self) -> int:
-        return self.slices[-1][1]
+    def scenarios(self) -> tuple:
+        return self.members
 
     @property
-    def gyro_noise(self) -> bool:
-        return bool(self.params.sim.gyro_noise)
+    def steps_per_variant(self) -> int:
+        return self.steps
 
 
 @dataclass(frozen=True)
@@ -75,40 +72,15 @@ def check_heldout_differs(job, train: dict, heldout: dict):
             if tuple(float(he[k][j]) for k in keys) in seen:
                 raise ConfigError(
                     job.source,
-                    f"scenario[{i}].heldout",
+                    f"scenario.{i}.heldout",
                     "held-out variants different from the training ones (another [heldout] "
                     "seed, or other ranges)",
                     f"held-out variant {j} of '{scn.name}' equals a training variant",
                 )
 
 
-def set_path(table: dict, key: str, value, source="<table>"):
-    """Set a dotted key in a nested table; integer parts index lists
-    (``"base.q_deg_s.sines.0.amp"``). Missing tables are created, missing list items not."""
-    parts = key.split(".")
-    node = table
-    for depth, part in enumerate(parts):
-        last = depth == len(parts) - 1
-        where = ".".join(parts[: depth + 1])
-        if isinstance(node, list):
-            if not part.isdigit() or int(part) >= len(node):
-                raise ConfigError(source, key, f"an index into the list at '{where}'", part)
-            idx = int(part)
-            if last:
-                node[idx] = value
-            else:
-                node = node[idx]
-        elif isinstance(node, dict):
-            if last:
-                node[part] = value
-            else:
-                node = node.setdefault(part, {})
-        else:
-            raise ConfigError(source, key, f"a table or list at '{where}'", node)
-
-
-def scenario_table(job, scn, which: str, values: dict, controller: str) -> dict:
-    """The raw table of one scenario in one set, with arrays at the drawn keys."""
+def scenario_table(job, scn, which: str, controller: str) -> dict:
+    """The raw table of one scenario in one set (the drawn keys not yet set)."""
     spec = getattr(job, which)
     source = _source(job, scn)
     table = copy.deepcopy(read_toml(scn.config))
@@ -124,8 +96,6 @@ def scenario_table(job, scn, which: str, values: dict, controller: str) -> dict:
     )
     if controller != job.controller:  # compared controllers run their Table I gains
         table[job.axis].pop("gains", None)
-    for key, arr in values.items():
-        set_path(table, key, arr, source)
     return table
 
 
@@ -133,34 +103,24 @@ def build(job, which: str, draws: dict, controller: str | None = None, dtype=Non
     """Load every scenario of a set (validated by jaxlos, no compile) and group them."""
     controller = controller or job.controller
     dtype = dtype or getattr(jnp, job.dtype)
-    loaded = []
+    batches, scenarios = [], {}
     for scn in job.scenarios:
-        values = draws[scn.name]
-        source = _source(job, scn)
-        table = scenario_table(job, scn, which, values, controller)
-        first = {k: v[0].item() for k, v in values.items()}
-        ref_table = scenario_table(job, scn, which, first, controller)
+        table = scenario_table(job, scn, which, controller)
         n = getattr(job, which).variants
-        params = batch(params_from_dict(table, source), n, params_from_dict(ref_table, source))
-        loaded.append((scn, params))
+        params = load_batch(table, draws[scn.name], source=_source(job, scn), size=n)
+        batches.append((scn.name, params))
+        scenarios[scn.name] = scn
     groups = []
-    for members in _by_structure(loaded, lambda scn: scn.window):
-        params = _concatenate([_pad(p, members) for _, p in members])
-        params = cast(jax.tree_util.tree_map(jnp.asarray, params), dtype)
-        sizes = [getattr(job, which).variants] * len(members)
-        starts = np.cumsum([0] + sizes)
-        sim = members[0][1].sim
-        groups.append(
-            Group(
-                params=params,
-                scenarios=tuple(s.name for s, _ in members),
-                slices=tuple((int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])),
-                weights=tuple(s.weight for s, _ in members),
-                steps_per_variant=int(sim.n_rate * sim.n_current),
-                eps_scale=np.repeat([s.eps_scale for s, _ in members], sizes),
-                window=members[0][0].window,
-            )
-        )
+    for g in group_by_structure(batches, extra=lambda name: scenarios[name].window):
+        members = [scenarios[name] for name in g.members]
+        params = cast(jax.tree_util.tree_map(jnp.asarray, g.params), dtype)
+        sizes = [b - a for a, b in g.slices]
+        groups.append(ScenarioGroup(
+            params=params, members=g.members, slices=g.slices, steps=g.steps,
+            weights=tuple(s.weight for s in members),
+            eps_scale=np.repeat([s.eps_scale for s in members], sizes),
+            window=members[0].window,
+        ))  # fmt: skip
     return VariantSet(which, controller, tuple(groups), draws)
 
 
@@ -168,69 +128,7 @@ def _source(job, scn) -> str:
     return f"{job.source} (scenario '{scn.name}': {scn.config.name})"
 
 
-def _is_signal(x) -> bool:
-    return isinstance(x, Signal)
-
-
-def _skeleton(params):
-    """What must agree for two scenarios to share a batch: the tree (with its static
-    structure) and every non-signal leaf's shape."""
-    nodes, treedef = jax.tree_util.tree_flatten(params, is_leaf=_is_signal)
-    shapes = tuple(None if _is_signal(n) else np.shape(n) for n in nodes)
-    return treedef, shapes
-
-
-def _by_structure(loaded, extra):
-    """Scenarios with the same compiled structure (and the same ``extra(scenario)``)."""
-    groups = {}
-    for scn, params in loaded:
-        groups.setdefault((_skeleton(params), extra(scn)), []).append((scn, params))
-    return list(groups.values())
-
-
-def _pad(params, members):
-    """Pad every signal to the longest one at its place among ``members``."""
-    trees = [jax.tree_util.tree_flatten(p, is_leaf=_is_signal) for _, p in members]
-    nodes, treedef = jax.tree_util.tree_flatten(params, is_leaf=_is_signal)
-    out = []
-    for k, node in enumerate(nodes):
-        if _is_signal(node):
-            others = [t[0][k] for t in trees]
-            n_steps = max(o.step_amp.shape[-1] for o in others)
-            n_sines = max(o.sine_amp.shape[-1] for o in others)
-            node = _pad_signal(node, n_steps, n_sines)
-        out.append(node)
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-def _pad_signal(sig: Signal, n_steps: int, n_sines: int) -> Signal:
-    """Zero-amplitude steps (rise 1 s, no division by zero) and sines contribute nothing."""
-
-    def pad(x, n, fill):
-        x = np.asarray(x)
-        extra = np.full(x.shape[:-1] + (n - x.shape[-1],), fill, dtype=x.dtype)
-        return np.concatenate([x, extra], axis=-1)
-
-    return Signal(
-        sig.const,
-        pad(sig.step_amp, n_steps, 0.0),
-        pad(sig.step_t0, n_steps, 0.0),
-        pad(sig.step_rise, n_steps, 1.0),
-        pad(sig.sine_amp, n_sines, 0.0),
-        pad(sig.sine_freq, n_sines, 0.0),
-        pad(sig.sine_phase, n_sines, 0.0),
-    )
-
-
-def _concatenate(trees):
-    if len(trees) == 1:
-        return trees[0]
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *trees)
-
-
-def with_seeds(group: Group, seeds) -> Group:
+def with_seeds(group: ScenarioGroup, seeds) -> ScenarioGroup:
     """The group with new gyro-noise seeds (one per variant); nothing recompiles."""
-    from dataclasses import replace
-
     sim = replace(group.params.sim, seed=jnp.asarray(seeds, group.params.sim.seed.dtype))
     return replace(group, params=replace(group.params, sim=sim))

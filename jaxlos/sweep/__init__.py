@@ -6,22 +6,20 @@ From code::
     from jaxlos import sweep
     spec = sweep.load_spec("configs/sweep_load.toml")
     result = sweep.run_sweep(spec, out="runs/sweep_load")     # result.table: numpy columns
-    params = sweep.draw_variants("configs/case2.toml",
-                                 {"plant.inertia_scale": ("uniform", 0.8, 1.2)}, n=256, seed=0)
+    values = jaxlos.draw_values({"plant.inertia_scale": [0.8, 1.2]}, n=256, seed=0)
+    params = jaxlos.load_batch("configs/case2.toml", values)   # batched Params
     metrics = sweep.run_batch(params)                          # "pitch.rms_error_deg_s" -> array
+
+Draws, batches, groups and chunks are jaxlos' variants layer (`jaxlos.Draw`,
+`jaxlos.load_batch`, `jaxlos.Group`, `jaxlos.plan_chunks`), shared with `jaxlos tune`.
 """
 
-from ._grid import Group as Group
 from ._grid import Variants as Variants
-from ._grid import batch_params as batch_params
 from ._grid import build_variants as build_variants
-from ._grid import draw_values as draw_values
-from ._grid import draw_variants as draw_variants
 from ._grid import grid_values as grid_values
 from ._run import SweepResult as SweepResult
 from ._run import run_batch as run_batch
 from ._run import run_sweep as run_sweep
-from ._spec import Draw as Draw
 from ._spec import GridAxis as GridAxis
 from ._spec import SweepSpec as SweepSpec
 from ._spec import load_spec as load_spec
@@ -31,16 +29,11 @@ from ._table import read_table as read_table
 __all__ = [
     "SweepSpec",
     "GridAxis",
-    "Draw",
     "load_spec",
     "spec_from_dict",
     "build_variants",
     "Variants",
-    "Group",
     "grid_values",
-    "draw_values",
-    "batch_params",
-    "draw_variants",
     "run_batch",
     "run_sweep",
     "SweepResult",

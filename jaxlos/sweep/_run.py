@@ -24,8 +24,9 @@ from .._config import ConfigError
 from .._devices import map_variants, variant_sharding
 from .._loop import init_state, simulate
 from .._metrics import METRICS, OBSERVER_METRICS
+from .._variants import Chunk, plan_chunks
 from ..controllers import CONTROLLERS
-from ._grid import Group, Variants, build_variants
+from ._grid import Variants, build_variants
 from ._spec import DEFAULT_BUDGET_GB, DEFAULT_CHUNK, SweepSpec, load_spec
 
 # Measured with `memory_analysis()` of compiled chunks (benchmarks/bench_sweep.py): device
@@ -33,15 +34,6 @@ from ._spec import DEFAULT_BUDGET_GB, DEFAULT_CHUNK, SweepSpec, load_spec
 # host-side copy and for loops with more axes or a delay line.
 BYTES_FACTOR = 3.0
 _COMPILED: dict = {}  # (structure, shapes, dtypes, devices) -> compiled chunk function
-
-
-@dataclass(frozen=True)
-class Chunk:
-    index: int
-    group: int
-    lo: int  # positions in the group's rows
-    hi: int
-    size: int  # compiled batch (hi - lo, padded to a multiple of the device count)
 
 
 @dataclass
@@ -81,28 +73,6 @@ def variant_bytes(params, dtype) -> int:
     s_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state))
     m_bytes = len(one.axes) * len(METRICS) * np.dtype(dtype).itemsize
     return int(BYTES_FACTOR * (p_bytes + s_bytes) + m_bytes)
-
-
-def plan_chunks(sizes, per_variant, budget_gb, cap, n_dev, source="<spec>") -> list:
-    """Chunks of each group: as large as the budget (per device) and ``cap`` allow,
-    balanced, each a multiple of ``n_dev`` variants once padded."""
-    chunks = []
-    for g, (n, b) in enumerate(zip(sizes, per_variant)):
-        per_dev = int(budget_gb * 1e9 // b)
-        if per_dev < 1:
-            raise ConfigError(
-                source,
-                "memory_budget_gb",
-                f"at least {b / 1e9:.3g} GB: one variant needs about {b} bytes",
-                budget_gb,
-            )
-        most = max(n_dev, min(per_dev * n_dev, cap) // n_dev * n_dev)
-        count = -(-n // most)
-        size = -(-n // count)
-        size = -(-size // n_dev) * n_dev
-        for lo in range(0, n, size):
-            chunks.append(Chunk(len(chunks), g, lo, min(n, lo + size), size))
-    return chunks
 
 
 def default_chunk(devices) -> int:
@@ -222,7 +192,7 @@ def run_batch(
     chunks = plan_chunks(
         [n],
         [variant_bytes(params, dtype)],
-        memory_budget_gb,
+        memory_budget_gb * 1e9,
         chunk_size or default_chunk(devices),
         len(devices),
     )
@@ -340,7 +310,7 @@ def run_sweep(
     per_variant = [variant_bytes(g.params, dtype) for g in variants.groups]
     sizes = [len(g.rows) for g in variants.groups]
     cap = spec.chunk_size or default_chunk(devices)
-    chunks = plan_chunks(sizes, per_variant, budget, cap, n_dev, spec.source)
+    chunks = plan_chunks(sizes, per_variant, budget * 1e9, cap, n_dev, spec.source)
     writer = out is not None and jax.process_index() == 0
 
     done, results, diverged = set(), {}, 0  # results: column -> array over all variants
@@ -414,7 +384,7 @@ def run_sweep(
         },
         groups=[
             dict(
-                controller=g.controller,
+                controller=g.params.pitch.controller,
                 fixed=g.fixed,
                 variants=len(g.rows),
                 steps_per_variant=g.steps,
@@ -489,4 +459,4 @@ def _table(variants: Variants, results: dict) -> dict:
     return table
 
 
-__all__ = ["run_sweep", "run_batch", "SweepResult", "plan_chunks", "variant_bytes", "Group"]
+__all__ = ["run_sweep", "run_batch", "SweepResult", "variant_bytes"]

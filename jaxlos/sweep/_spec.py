@@ -14,12 +14,12 @@ A spec's keys (see ``configs/sweep_*.toml``)::
     [controller_overrides.pid]       # dotted keys for one controller only
     "pitch.gains.kp" = 150.0
     [[grid]]                         # one axis of the cartesian product
-    key = "pitch.load_torque.sines[0].amp"
+    key = "pitch.load_torque.sines.0.amp"
     start = 0.05, stop = 1.0, num = 64, spacing = "linear"   # or "log"; or values = [..]
     label = "load sine amplitude", unit = "N m", mark = 0.35, mark_label = "Case 2"
     [monte_carlo]                    # `samples` draws at every grid point
     samples = 100, seed = 0, vary_noise_seed = true
-    [[monte_carlo.draw]]
+    [[monte_carlo.draw]]             # a draw (`jaxlos.Draw`), the schema of tuning jobs
     key = "plant.inertia_scale", dist = "uniform", low = 0.8, high = 1.2
     [plot]
     metric = "rms_error_deg_s"       # or a list; "pitch.rms_error_deg_s" names the axis
@@ -29,21 +29,16 @@ A spec's keys (see ``configs/sweep_*.toml``)::
 import copy
 import hashlib
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .._config import ConfigError, _Reader, read_toml
+from .._config import ConfigError, _Reader, merge, read_toml, split_key
 from .._metrics import METRICS
+from .._variants import parse_draw
 from ..controllers import CONTROLLERS
 
-DISTRIBUTIONS = {
-    "uniform": ("low", "high"),
-    "normal": ("mean", "std"),
-    "log_uniform": ("low", "high"),
-}
 SPACINGS = ("linear", "log")
 REDUCTIONS = ("mean", "median", "max", "min")
 DTYPES = ("float32", "float64")
@@ -51,12 +46,11 @@ DEFAULT_BUDGET_GB = 4.0  # safe on a 24 GiB machine: the chunk, its host copy, t
 # Cap on variants per chunk and device, for progress and resume granularity: on CPU a
 # chunk of Case 2 then takes about a minute; accelerators need larger batches to fill.
 DEFAULT_CHUNK = {"cpu": 32768, "other": 1 << 20}
-_TOKEN = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 
 
 @dataclass(frozen=True)
 class GridAxis:
-    key: str  # dotted config key, e.g. "pitch.load_torque.sines[0].amp"
+    key: str  # dotted config key, e.g. "pitch.load_torque.sines.0.amp"
     values: np.ndarray
     spacing: str = "linear"  # how the values were made; "log" also means a log plot axis
     label: str | None = None
@@ -64,15 +58,6 @@ class GridAxis:
     mark: float | None = None  # a reference value drawn on plots (e.g. the Table I gain)
     mark_label: str | None = None
     explicit: bool = False  # given as a list of values (not start/stop/num)
-
-
-@dataclass(frozen=True)
-class Draw:
-    key: str
-    dist: str  # one of DISTRIBUTIONS
-    args: tuple  # the distribution's parameters, in DISTRIBUTIONS order
-    label: str | None = None
-    unit: str | None = None
 
 
 @dataclass(frozen=True)
@@ -138,74 +123,6 @@ def _json_default(x):
     raise TypeError(f"not serializable: {type(x)}")
 
 
-# -- dotted keys ------------------------------------------------------------------------
-
-
-def parse_key(key, source="<spec>", where="key"):
-    """``"pitch.load_torque.sines[0].amp"`` -> ``["pitch", "load_torque", "sines", 0, "amp"]``."""
-    if not isinstance(key, str) or not key:
-        raise ConfigError(source, where, "a dotted config key such as 'pitch.gains.k1'", key)
-    tokens = []
-    for part in key.split("."):
-        m = _TOKEN.match(part)
-        if not m:
-            raise ConfigError(
-                source, where, "a dotted config key such as 'pitch.load_torque.sines[0].amp'", key
-            )
-        tokens.append(m.group(1))
-        tokens.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
-    return tokens
-
-
-def set_key(table: dict, key: str, value, source="<spec>", where="key"):
-    """Set ``key`` (dotted, with ``[i]`` list indices) in ``table`` in place. Missing tables
-    are created (the config loader then rejects names it does not know); a list index
-    must exist in the config."""
-    tokens = parse_key(key, source, where)
-    node, path = table, ""
-    for tok, nxt in zip(tokens[:-1], tokens[1:]):
-        if isinstance(tok, int):
-            child = node[tok]
-            path += f"[{tok}]"
-        else:
-            if tok not in node:
-                node[tok] = [] if isinstance(nxt, int) else {}
-            child = node[tok]
-            path += ("." if path else "") + tok
-        if isinstance(nxt, int):
-            if not isinstance(child, list) or nxt >= len(child):
-                n = len(child) if isinstance(child, list) else 0
-                raise ConfigError(
-                    source,
-                    where,
-                    f"a key of the config: '{path}' has {n} entries, so index [{nxt}] of "
-                    f"'{key}' does not exist",
-                    key,
-                )
-        elif not isinstance(child, dict):
-            raise ConfigError(
-                source, where, f"a key of the config: '{path}' is not a table in it", key
-            )
-        node = child
-    node[tokens[-1]] = value
-
-
-def apply_overrides(table: dict, overrides: dict, source="<spec>", where="overrides") -> dict:
-    """A deep copy of ``table`` with ``overrides`` (dotted keys or nested tables) set."""
-    out = copy.deepcopy(table)
-    for key, value in _flatten(overrides):
-        set_key(out, key, copy.deepcopy(value), source, f"{where}.{key}")
-    return out
-
-
-def _flatten(d, prefix=""):
-    for k, v in d.items():
-        if isinstance(v, dict) and not (prefix + k).endswith(("_deg_s", "load_torque")):
-            yield from _flatten(v, f"{prefix}{k}.")
-        else:
-            yield prefix + k, v
-
-
 # -- parsing ----------------------------------------------------------------------------
 
 
@@ -237,7 +154,7 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".") -> SweepSpec:
     overrides = r.raw("overrides", {})
     if not isinstance(overrides, dict):
         raise r.error("overrides", "a table of dotted config keys", overrides)
-    config = apply_overrides(config, overrides, source)
+    config = merge(config, overrides, source)
 
     controllers = r.raw("controllers", None)
     if controllers is not None:
@@ -260,7 +177,6 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".") -> SweepSpec:
             raise r.error(f"controller_overrides.{c}", "a controller: " + ", ".join(CONTROLLERS))
         if not isinstance(v, dict):
             raise r.error(f"controller_overrides.{c}", "a table of dotted config keys", v)
-    co = {c: dict(_flatten(v)) for c, v in co.items()}
 
     grid = _grid_axes(r, source)
     samples, mc_seed, vary, draws = _monte_carlo(r, source)
@@ -270,9 +186,8 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".") -> SweepSpec:
             raise r.error("grid", "each config key swept once (grid or draw)", k)
     if vary and "sim.seed" in keys:
         raise r.error("monte_carlo.vary_noise_seed", "false when 'sim.seed' is itself swept", True)
-    structural = {"controller", "pitch.controller", "yaw.controller"}
     for k in keys:
-        if k in structural:
+        if k in ("pitch.controller", "yaw.controller"):
             raise r.error("grid", "the 'controllers' list for the controller, not an axis", k)
 
     dtype = r.raw("dtype", None)
@@ -305,6 +220,7 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".") -> SweepSpec:
 
 
 def _labels(t: _Reader):
+    """An axis' optional ``label`` and ``unit`` strings."""
     label, unit = t.raw("label"), t.raw("unit")
     for name, v in (("label", label), ("unit", unit)):
         if v is not None and not isinstance(v, str):
@@ -318,10 +234,10 @@ def _grid_axes(r: _Reader, source) -> list:
         raise r.error("grid", "a list of tables ([[grid]])", items)
     axes = []
     for i, item in enumerate(items):
-        t = _Reader(source, item, f"grid[{i}].")
+        t = _Reader(source, item, f"grid.{i}.")
         key = t.raw("key")
-        parse_key(key, source, t.key("key"))
-        where = f"grid[{i}] ({key})"
+        split_key(key, source, t.key("key"))
+        where = f"grid.{i} ({key})"
         if t.has("values"):
             for k in ("start", "stop", "num"):
                 if t.has(k):
@@ -387,28 +303,14 @@ def _monte_carlo(r: _Reader, source):
         raise m.error("draw", "a list of tables ([[monte_carlo.draw]])", items)
     draws = []
     for i, item in enumerate(items):
-        t = _Reader(source, item, f"monte_carlo.draw[{i}].")
-        key = t.raw("key")
-        parse_key(key, source, t.key("key"))
-        dist = t.raw("dist")
-        if dist not in DISTRIBUTIONS:
-            raise t.error("dist", "one of " + ", ".join(map(repr, DISTRIBUTIONS)), dist)
-        args = tuple(float(t.number(a)) for a in DISTRIBUTIONS[dist])
-        _check_dist(t, dist, args)
-        label, unit = _labels(t)
-        t.done()
-        draws.append(Draw(key, dist, args, label, unit))
+        where = f"monte_carlo.draw.{i}"
+        if not isinstance(item, dict):
+            raise ConfigError(source, where, "a table { key, dist, low, high }", item)
+        key = item.get("key")
+        split_key(key, source, f"{where}.key")
+        draws.append(parse_draw(key, item, source, where, skip=("key",)))
     m.done()
     return samples, seed, vary, draws
-
-
-def _check_dist(t: _Reader, dist, args):
-    if dist == "normal" and args[1] <= 0:
-        raise t.error("std", "a standard deviation > 0", args[1])
-    if dist in ("uniform", "log_uniform") and not args[1] > args[0]:
-        raise t.error("high", f"a bound above low = {args[0]}", args[1])
-    if dist == "log_uniform" and args[0] <= 0:
-        raise t.error("low", "a bound > 0 for a log-uniform draw", args[0])
 
 
 def _plot(r: _Reader, grid) -> PlotSpec:
