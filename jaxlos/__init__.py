@@ -35,6 +35,7 @@ from ._params import Params as Params
 from ._params import batch as batch
 from ._params import cast as cast
 from ._params import with_values as with_values
+from ._resources import shipped_configs as shipped_configs
 from ._signals import Signal as Signal
 
 try:

@@ -11,10 +11,11 @@ import numpy as np
 from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
+from ._resources import shipped_configs
 from .cli import HelpFormatter
 from .controllers import CONTROLLERS
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = shipped_configs()
 # `reproduce` runs the paper's controllers, whatever else is registered: its claims and
 # figures are the paper's.
 PAPER_CONTROLLERS = ("pid", "smc", "ftc", "sosmc_ftdo")

@@ -4,7 +4,6 @@ anything is compiled."""
 
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import pytest
 import jaxlos
 from jaxlos import _signals
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = jaxlos.shipped_configs()
 CASE1, CASE2 = CONFIGS / "case1.toml", CONFIGS / "case2.toml"
 DEG = math.pi / 180
 

@@ -8,7 +8,6 @@ per case, shared through a module-scoped fixture.
 
 import math
 import warnings
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +19,7 @@ import jaxlos
 from jaxlos import _motor
 from jaxlos.controllers import CONTROLLERS, RateMeasurement, ftdo, stw
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = jaxlos.shipped_configs()
 
 
 def fdtype():

@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +19,7 @@ import pytest
 import jaxlos
 from jaxlos import _loop
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = jaxlos.shipped_configs()
 CASE1, CASE2 = CONFIGS / "case1.toml", CONFIGS / "case2.toml"
 SHORT = {"sim.horizon": 0.1, "metrics.steady_start": 0.05}  # 1000 rate-loop samples
 TRACE_EVERY = 10

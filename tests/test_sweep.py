@@ -10,7 +10,6 @@ import shutil
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +19,7 @@ import pytest
 import jaxlos
 from jaxlos import sweep
 
-ROOT = Path(__file__).resolve().parent.parent
-CASE2 = ROOT / "configs" / "case2.toml"
+CASE2 = jaxlos.shipped_configs() / "case2.toml"
 BASE = {"sim.horizon": 0.02, "metrics.steady_start": 0.01}
 X64 = os.environ.get("JAXLOS_TEST_X64", "1") != "0"
 RTOL = 1e-9 if X64 else 2e-4

@@ -3,16 +3,14 @@ anything compiles (the chunk compiler is replaced by one that fails the test).""
 
 import shutil
 import textwrap
-from pathlib import Path
 
 import pytest
-import jaxlos
 
+import jaxlos
 from jaxlos import ConfigError, sweep
 from jaxlos.sweep import _run
 
-ROOT = Path(__file__).resolve().parent.parent
-CASE2 = ROOT / "configs" / "case2.toml"
+CASE2 = jaxlos.shipped_configs() / "case2.toml"
 HEAD = f"""
 config = "{CASE2}"
 controllers = ["sosmc_ftdo"]

@@ -17,8 +17,8 @@ from jaxlos import METRICS, STRUCTURAL_KEYS, ConfigError, parse_draw, read_toml,
 from jaxlos import ConfigReader as _Reader
 from jaxlos.controllers import CONTROLLERS, stw
 
-# The repository's configs/ folder (an editable install runs from the clone).
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+# The shipped configs: the default job, and where scenario paths are looked up last.
+CONFIGS = jaxlos.shipped_configs()
 DEFAULT_JOB = CONFIGS / "tune_default.toml"
 
 AGGREGATES = ("mean", "cvar", "smooth_max")
