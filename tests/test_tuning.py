@@ -196,6 +196,20 @@ def test_resume_gives_the_uninterrupted_result(job, problem, tmp_path, method):
     assert resumed.variant_steps == whole.variant_steps
 
 
+def test_cmaes_draws_from_the_job_seed_alone(job, problem, tmp_path):
+    """pycma samples from a generator seeded by the job, never numpy's global state."""
+    np.random.seed(1)
+    before = np.random.get_state()[1].copy()
+    first = run_cmaes(job, problem, tmp_path / "first", progress=False)
+    np.testing.assert_array_equal(np.random.get_state()[1], before)  # left alone
+    np.random.seed(2)
+    again = run_cmaes(job, problem, tmp_path / "again", progress=False)
+    assert _comparable(again.history) == _comparable(first.history)
+    reseeded = replace(job, train=replace(job.train, seed=job.train.seed + 1))
+    other = run_cmaes(reseeded, problem, tmp_path / "other", progress=False)
+    assert [r["sigma"] for r in other.history] != [r["sigma"] for r in first.history]
+
+
 def test_non_finite_step_is_skipped_and_never_the_result(job, problem, tmp_path, monkeypatch):
     calls = []
     original = tuning.Evaluator.value_and_grad

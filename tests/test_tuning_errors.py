@@ -128,6 +128,17 @@ def test_resume_with_a_checkpoint_of_another_job(tmp_path):
         tune(job, out, resume=True, progress=False)
 
 
+def test_resume_with_a_cmaes_checkpoint_without_pycma_state(tmp_path):
+    out = tmp_path / "run"
+    job = tuning.load_job(job_file(tmp_path, lambda t: None))
+    # the leaves of an older strategy's state tree, without the pickled pycma strategy
+    old_state = {"es.0": np.zeros(2)}
+    _checkpoint.save(out, job, "cmaes", {"step": 1}, best_theta=np.zeros(2), **old_state)
+    with pytest.raises(ConfigError, match="pycma") as info:
+        tune(job, out, method="cmaes", resume=True, progress=False)
+    assert info.value.key == "es" and "checkpoint.npz" in str(info.value)
+
+
 def test_resume_without_checkpoint(tmp_path):
     job = tuning.load_job(job_file(tmp_path, lambda t: None))
     with pytest.raises(ConfigError, match="checkpoint to resume"):

@@ -1,31 +1,64 @@
-"""Derivative-free baseline: CMA-ES (evosax) on the same objective and sets.
+"""Derivative-free baseline: CMA-ES (pycma, N. Hansen's reference implementation) on the
+same objective and sets.
 
 CMA-ES needs no gradient, so by default it scores candidates on the exact model
-(``[cmaes] eps = 0``). A generation is one compiled call over (population x variants);
-candidates outside the bounds are projected onto them before they are scored and told.
-Same checkpoints, resume, history and cost accounting as the gradient method.
+(``[cmaes] eps = 0``). pycma asks for a generation, the evaluator scores it as one
+compiled call over (population x variants), pycma is told the scores. Candidates outside
+the bounds are projected onto them before they are scored and told (pycma clips a told
+point that its distribution would not have sampled). Same checkpoints, resume, history
+and cost accounting as the gradient method.
 """
 
-import jax
+import pickle
+from pathlib import Path
+
+import cma
 import jax.numpy as jnp
 import numpy as np
+
+from jaxlos import ConfigError
 
 from . import _checkpoint
 from ._train import Clock, Result, _bar, finish, initial_scores
 
 
-def _allow_rank_promotion():
-    """evosax broadcasts ranks implicitly; allow it inside its calls only (a scoped
-    setting: the caller's global jax config is left alone)."""
-    return jax.numpy_rank_promotion("allow")
+class _Normal:
+    """pycma's ``randn(lam, N)`` from a generator of our own: pycma's default draws from
+    numpy's global state, which any other code moves; this one is seeded by the job and
+    pickled with the strategy, so a resumed run draws what the uninterrupted run drew."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, *shape):
+        return self.rng.standard_normal(shape)
 
 
-def _strategy(job, d):
-    from evosax.algorithms import CMA_ES  # imported here: only this method needs evosax
+def _strategy(job, theta0) -> cma.CMAEvolutionStrategy:
+    options = {
+        "popsize": job.cmaes.population,
+        "randn": _Normal(job.train.seed),
+        "seed": np.nan,  # no reseeding of numpy's global state: `_Normal` draws
+        "verbose": -9,  # no prints, no data files: the history is ours
+        "verb_log": 0,
+        "verb_disp": 0,
+    }  # the run lasts `generations`: pycma's stopping rules (es.stop()) are not consulted
+    return cma.CMAEvolutionStrategy(np.asarray(theta0, float), job.cmaes.sigma_init, options)
 
-    es = CMA_ES(population_size=job.cmaes.population, solution=jnp.zeros((d,)))
-    params = es.default_params.replace(std_init=jnp.asarray(job.cmaes.sigma_init))
-    return es, params
+
+def _save_strategy(es) -> np.ndarray:
+    return np.frombuffer(pickle.dumps(es), np.uint8)
+
+
+def _load_strategy(out, arrays) -> cma.CMAEvolutionStrategy:
+    if "es" not in arrays:
+        raise ConfigError(
+            Path(out) / _checkpoint.NAME, "es",
+            "a CMA-ES checkpoint with pycma's state (this one is from an older jaxlos); "
+            "use --overwrite to start again",
+        )  # fmt: skip
+    # pickle: the strategy is a Python object; the file is the run's own checkpoint.
+    return pickle.loads(arrays["es"].tobytes())
 
 
 def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> Result:
@@ -33,13 +66,9 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     tuned = problem.tuned
     theta0 = tuned.init_theta()
     saved = _checkpoint.load(out, job, "cmaes") if resume else None
-    es, es_params = _strategy(job, tuned.size)
+    es = _strategy(job, theta0) if saved is None else _load_strategy(out, saved[1])
 
     exact0 = initial_scores(ev, theta0)
-    key = jax.random.key(job.train.seed)
-    key, k_init = jax.random.split(key)
-    with _allow_rank_promotion():
-        es_state = es.init(k_init, jnp.asarray(theta0), es_params)
     state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
                  variant_steps=0, compile_s=0.0)  # fmt: skip
     best_theta = np.asarray(theta0)
@@ -47,8 +76,6 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
         meta, arrays = saved
         state.update({k: meta.get(k, v) for k, v in state.items()})
         best_theta = arrays["best_theta"]
-        es_state = _checkpoint.restore_tree("es", es_state, arrays)
-        key = _checkpoint.restore_tree("key", key, arrays)
     ev.variant_steps = state["variant_steps"]
     compile_before = state["compile_s"]  # compile time of the runs before a resume
     clock = Clock(ev, state["elapsed"])
@@ -57,17 +84,13 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     eps = job.cmaes.eps
 
     for k in range(state["step"], gens):
-        key, k_ask, k_tell = jax.random.split(key, 3)
-        with _allow_rank_promotion():
-            population, es_state = es.ask(k_ask, es_state, es_params)
-        population = tuned.project(jnp.asarray(population, problem.dtype))
+        population = tuned.project(jnp.asarray(np.asarray(es.ask()), problem.dtype))
         fitness = ev.objective_of(ev.population_values(population, eps=eps))
         finite = np.isfinite(fitness)
         if not finite.all():
             state["skipped"].append(k + 1)
         told = np.where(finite, fitness, np.inf if finite.any() else 0.0)
-        with _allow_rank_promotion():
-            es_state, _ = es.tell(k_tell, population, jnp.asarray(told), es_state, es_params)
+        es.tell(list(np.asarray(population, float)), told.tolist())
         i = int(np.argmin(np.where(finite, fitness, np.inf)))
         gen_best = float(fitness[i]) if finite.any() else float("nan")
         if eps == 0 and finite.any() and gen_best < state["best"]:
@@ -75,10 +98,10 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
             best_theta = np.asarray(population[i])
         mean_loss = float(np.mean(fitness[finite])) if finite.any() else float("nan")
         exact = state["best"] if eps == 0 else ""
-        row = dict(step=k + 1, loss=gen_best, mean_loss=mean_loss, sigma=float(es_state.std),
+        row = dict(step=k + 1, loss=gen_best, mean_loss=mean_loss, sigma=float(es.sigma),
                    skipped=int(not finite.all()), exact=exact)  # fmt: skip
         if eps > 0 and ((k + 1) % job.optimizer.eval_every == 0 or k + 1 == gens):
-            mean = np.asarray(tuned.project(jnp.asarray(es_state.mean, problem.dtype)))
+            mean = np.asarray(tuned.project(jnp.asarray(es.mean, problem.dtype)))
             exact = float(ev.objective_of(ev.population_values(mean[None], eps=0.0))[0])
             row["exact"] = exact
             if np.isfinite(exact) and exact < state["best"]:
@@ -92,12 +115,11 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
                 out, job, "cmaes",
                 dict(state, elapsed=clock.elapsed, variant_steps=ev.variant_steps,
                  compile_s=compile_before + ev.compile_s),
-                best_theta=np.asarray(best_theta), **_checkpoint.tree_arrays("es", es_state),
-                **_checkpoint.tree_arrays("key", key),
+                best_theta=np.asarray(best_theta), es=_save_strategy(es),
             )  # fmt: skip
         bar.update(1)
         bar.set_postfix(best=f"{state['best']:.4g}", gen=f"{gen_best:.4g}",
-                        sigma=f"{float(es_state.std):.3g}")  # fmt: skip
+                        sigma=f"{float(es.sigma):.3g}")  # fmt: skip
         if on_step is not None:
             on_step(k + 1)
     bar.close()
