@@ -65,7 +65,7 @@ def installed(tmp_path_factory):
     junk = (".git", ".venv", "runs", "build", "*.egg-info", "__pycache__", ".*_cache")
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*junk))
     env_dir = tmp / "venv"
-    venv.create(env_dir, with_pip=False)
+    venv.create(env_dir, with_pip=False, symlinks=os.name != "nt")  # as `python -m venv`
     scripts = env_dir / ("Scripts" if os.name == "nt" else "bin")
     python = scripts / Path(sys.executable).name
     purelib = "import sysconfig; print(sysconfig.get_path('purelib'))"
