@@ -22,11 +22,15 @@ from ._loop import LoopState as LoopState
 from ._loop import SimResult as SimResult
 from ._loop import StepInputs as StepInputs
 from ._loop import StepOutputs as StepOutputs
+from ._loop import finalize_metrics as finalize_metrics
+from ._loop import init_metrics as init_metrics
 from ._loop import init_state as init_state
 from ._loop import make_step as make_step
 from ._loop import simulate as simulate
 from ._loop import simulate_batch as simulate_batch
 from ._loop import step as step
+from ._loop import step_inputs as step_inputs
+from ._loop import update_metrics as update_metrics
 from ._metrics import METRICS as METRICS
 from ._motor import Motor as Motor
 from ._numerics import sign as sign
@@ -37,11 +41,6 @@ from ._params import cast as cast
 from ._params import with_values as with_values
 from ._resources import shipped_configs as shipped_configs
 from ._signals import Signal as Signal
-
-try:
-    __version__ = version("jaxlos")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0"
 from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
 from ._variants import Chunk as Chunk
 from ._variants import Draw as Draw
@@ -53,3 +52,8 @@ from ._variants import load_batch as load_batch
 from ._variants import parse_draw as parse_draw
 from ._variants import plan_chunks as plan_chunks
 from ._variants import split_chunks as split_chunks
+
+try:
+    __version__ = version("jaxlos")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0"

@@ -24,7 +24,7 @@ keeps the autodiff form; tests/test_perf_equivalence.py holds the two equal.
 import jax
 import jax.numpy as jnp
 
-from ._numerics import computed_together, sin_cos
+from ._fast import computed_together, sin_cos
 
 
 def rot_bk(v1):

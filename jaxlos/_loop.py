@@ -1,9 +1,10 @@
-"""The multi-rate sampled-data loop (design.md 4) and `simulate`.
+"""The multi-rate sampled-data loop and `simulate`.
 
 One rate-loop period is `step`: sample the gyro, run each axis' rate controller, then
 ``n_current`` current-loop periods, each an STW voltage update (zero-order hold) and an
 RK4 integration of the plant. `simulate` scans `step` over the horizon with the metrics
-folded in, so a batch keeps no traces unless asked for.
+folded in (`update_metrics`), so a batch keeps no traces unless asked for; users who
+scan `step` themselves get the same numbers.
 """
 
 import dataclasses
@@ -14,13 +15,11 @@ import jax
 import jax.numpy as jnp
 
 from . import _devices, _metrics, _motor, _params, _plant, _signals
-from ._numerics import log_positive, sin_cos
+from ._fast import anchor, log_positive, sin_cos
 from ._params import Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
 
-# Speed knobs (static; benchmarks/README.md has the measurements behind them).
 NOISE_BLOCK = 32  # rate samples whose gyro noise is drawn in one vectorized call
-REANCHOR = 32  # rate samples between anchors computed from scratch (`anchor_for`)
 
 
 @jax.tree_util.register_dataclass
@@ -39,6 +38,7 @@ class AxisState:
 class LoopState:
     plant: _plant.PlantState
     axes: tuple  # AxisState per driven axis, ``params.axes`` order
+    anchor: anchor.Anchor  # the plant's carried sin/cos (`_fast.anchor`)
 
 
 @jax.tree_util.register_dataclass
@@ -77,71 +77,33 @@ def init_state(params: Params) -> LoopState:
         ctrl = CONTROLLERS[axis.controller].init(axis.gains, dtype)
         z = jnp.zeros((), dtype)
         axes.append(AxisState(ctrl, z, z, jnp.zeros((params.sim.delay,), dtype)))
-    return LoopState(_plant.initial_state(params, dtype), tuple(axes))
-
-
-def step(params: Params, state: LoopState, inputs: StepInputs):
-    """One rate-loop period: ``(params, state, inputs) -> (state, outputs)``.
-
-    Its sin/cos anchor is computed from ``state`` (`simulate` carries it between steps
-    instead, `step_from`): the same numbers to rounding, and no extra state to carry."""
-    state, outputs, _ = step_from(params, state, inputs, fresh_anchor(params, state, inputs.index))
-    return state, outputs
-
-
-def fresh_anchor(params: Params, state: LoopState, index) -> _plant.Anchor:
-    """The `_plant.Anchor` of ``state`` at rate sample ``index``, computed from scratch."""
-    t = index * params.sim.rate_period
-    return _plant.anchor_at(params, t, _plant.unstack(state.plant))
-
-
-def anchor_for(params: Params, state: LoopState, index, carried: _plant.Anchor):
-    """The `_plant.Anchor` `simulate` starts rate sample ``index`` from: the one the
-    previous step ended with (``carried``, rotated over its current-loop periods), and
-    every `REANCHOR`-th sample one computed from scratch, so that the rotations'
-    rounding stays within a few ulp. Measured: +2-6% over a fresh anchor at every
-    sample (`step`), whose six full sin/cos were 330 of Case 2's 726 operations outside
-    the current-loop periods; the conditional costs nothing measurable."""
-    fresh = lambda: fresh_anchor(params, state, index)  # noqa: E731
-    return jax.lax.cond(index % REANCHOR == 0, fresh, lambda: carried)
+    plant = _plant.initial_state(params, dtype)
+    t0 = jnp.zeros((), dtype)
+    return LoopState(plant, tuple(axes), anchor.at(loop_params(params), t0, _plant.unstack(plant)))
 
 
 def loop_params(params: Params) -> Params:
-    """``params`` as a simulation loop reads them, computed once before it: the true and
-    nominal inertia matrices as their entries (`_params.unpacked`). Inside the loop each
-    entry of ``inertia_scale * (nominal + delta)`` was a strided slice of three
-    (variants, 3, 3) arrays, recomputed by every fused loop that reads it; measured, in
-    one process: Case 2 +15%, the 2-DOF mode +16% (benchmarks/README.md)."""
+    """``params`` as the loop reads them: the true and nominal inertia matrices as their
+    entries, computed once (`_params.unpacked`). `simulate` does this before its scan;
+    `step` does it for params that have not had it."""
+    if isinstance(params.plant, _params.LoopPlant):
+        return params
     return dataclasses.replace(params, plant=_params.unpacked(params.plant))
 
 
-def init_carry(params: Params):
-    """What `simulate` (and the tuner's rollout) carry from sample to sample, at rest:
-    ``(state, metric accumulators per axis, anchor)``."""
-    state = init_state(params)
-    dtype = jnp.result_type(params.sim.dt)
-    accs = tuple(_metrics.init(dtype) for _ in params.axes)
-    return state, accs, fresh_anchor(params, state, 0)
-
-
-def carried_step(params: Params, carry, inputs: StepInputs):
-    """One rate sample of `simulate`'s scan: `step_from` with the anchor carried
-    (`anchor_for`), then the in-scan metrics; ``(carry, outputs)``."""
-    state, accs, anchor = carry
-    anchor = anchor_for(params, state, inputs.index, anchor)
-    state, out, anchor = step_from(params, state, inputs, anchor)
-    accs = tuple(_metrics.update(acc, params.sim, out, k) for k, acc in enumerate(accs))
-    return (state, accs, anchor), out
-
-
-def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _plant.Anchor):
-    """`step` from ``anchor``, the anchor of ``state`` at the sample's time; returns
-    ``(state, outputs, anchor)``, the last the anchor of the new state, by rotation."""
+def step(params: Params, state: LoopState, inputs: StepInputs):
+    """One rate-loop period: ``(params, state, inputs) -> (state, outputs)``; the function
+    `simulate` scans (see `step_inputs` and `update_metrics` to scan it yourself)."""
+    params = loop_params(params)
     sim = params.sim
     Ts = sim.rate_period
     t = inputs.index * Ts
-    x = _plant.at_anchor(params, _plant.unstack(state.plant), anchor)
-    _, kin = _plant.mechanics(params, t, x, 0.0, anchor)
+    x = _plant.unstack(state.plant)
+    now = jax.lax.cond(  # from scratch now and then, so that the rotations' rounding stays small
+        inputs.index % anchor.REANCHOR == 0, lambda: anchor.at(params, t, x), lambda: state.anchor
+    )
+    x = anchor.attach(params, x, now)
+    _, kin = _plant.mechanics(params, x, *anchor.stage(params, t, 0.0, x, now))
 
     cmds, applied_cmds, new_axes, outs = [], [], [], []
     for k, name in enumerate(params.axes):
@@ -188,8 +150,8 @@ def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _pla
         )
 
     def current_period(carry, j):
-        x, stw_d, stw_q, anchor = carry
-        x = _plant.at_anchor(params, x, anchor)
+        x, stw_d, stw_q, start = carry
+        x = anchor.attach(params, x, start)
         tj = t + j * sim.dt
         u_d, u_q, nd, nq = [], [], [], []
         for k, name in enumerate(params.axes):
@@ -205,24 +167,25 @@ def step_from(params: Params, state: LoopState, inputs: StepInputs, anchor: _pla
             u_d.append(ud), u_q.append(uq), nd.append(vd), nq.append(vq)
 
         def f(tau, xx):
-            return _plant.derivative(params, tj, xx, u_d, u_q, tau, anchor)
+            return _plant.derivative(
+                params, xx, u_d, u_q, *anchor.stage(params, tj, tau, xx, start)
+            )
 
         x = _plant.rk4(f, x, sim.dt, sim.substeps)
-        # The next period's anchor goes through the loop carry: computed here, inside the
-        # period that uses it, XLA would recompute it in each stage's fused loop. The last
-        # period's is returned: `simulate` carries it into the next rate step.
-        return (x, tuple(nd), tuple(nq), _plant.anchor_after(params, tj, anchor, sim.dt, x)), None
+        # The next period's anchor goes through the loop carry: computed inside the period
+        # that uses it, XLA would recompute it in each stage's fused loop.
+        return (x, tuple(nd), tuple(nq), anchor.advanced(params, tj, start, sim.dt, x)), None
 
     stw_d = tuple(a.stw_d for a in new_axes)
     stw_q = tuple(a.stw_q for a in new_axes)
     # Not unrolled: measured, unrolling the two current periods gained nothing and
     # doubled the compile time of the two-axis loop.
-    (x, stw_d, stw_q, anchor), _ = jax.lax.scan(
-        current_period, (x, stw_d, stw_q, anchor), jnp.arange(sim.n_current)
+    (x, stw_d, stw_q, end), _ = jax.lax.scan(
+        current_period, (x, stw_d, stw_q, now), jnp.arange(sim.n_current)
     )
     new_axes = tuple(AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue) for k, a in enumerate(new_axes))
     outputs = StepOutputs(time=t, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]})
-    return LoopState(_plant.stack(x), new_axes), outputs, anchor
+    return LoopState(_plant.stack(x), new_axes, end), outputs
 
 
 def make_step():
@@ -244,10 +207,7 @@ def gyro_draws(key, index, n_axes: int, dtype):
     Axis ``k`` of sample ``i`` is one counter-based draw, ``fold_in(key, i * n_axes + k)``
     (one threefry hash), whatever the grouping of the samples: its 64 bits are two
     32-bit uniforms, turned into a normal by Box-Muller with the vectorizable log and
-    cos of `_numerics` (a tail cut at 6.7 sigma). Measured per sample on one core, in
-    one run: 10.7 ns, against 23.8 ns for ``jax.random.normal(fold_in(key, i))``, whose
-    two hashes and ``erf_inv`` (a scalar libm ``log1p``) were 18% of Case 2's run time;
-    Case 2 +14% (float64) and +17% (float32), the 2-DOF mode +7%.
+    cos of `_fast` (a tail cut at 6.7 sigma).
     """
     draws = []
     for k in range(n_axes):  # one axis at a time: no small minor axis in the arithmetic
@@ -257,20 +217,36 @@ def gyro_draws(key, index, n_axes: int, dtype):
     return jnp.stack(draws)
 
 
-def gyro_noise_at(params: Params, key, index):
-    """The gyro draws ``(n_axes,)`` of rate sample ``index`` (`gyro_draws`), or zeros
-    where the configuration has no noise."""
+def step_inputs(params: Params, index) -> StepInputs:
+    """What `simulate` feeds `step` at rate sample ``index``: the index and the gyro draws
+    of ``params.sim.seed`` (zeros where the configuration has no noise)."""
     n_axes = len(params.axes)
     dtype = jnp.result_type(params.sim.dt)
+    index = jnp.asarray(index)
     if not params.sim.gyro_noise:
-        return jnp.zeros((n_axes,), dtype)
-    return gyro_draws(key, index, n_axes, dtype)
+        return StepInputs(index, jnp.zeros((n_axes,), dtype))
+    return StepInputs(index, gyro_draws(jax.random.key(params.sim.seed), index, n_axes, dtype))
 
 
-def _gyro_noise(params: Params, key, first, count: int):
-    """`gyro_noise_at` ``(count, n_axes)`` for rate samples ``first, first+1, ...``: drawn
-    as one vectorized block, the same numbers as drawing each sample alone."""
-    return jax.vmap(lambda i: gyro_noise_at(params, key, i))(first + jnp.arange(count))
+def init_metrics(params: Params) -> tuple:
+    """The in-scan metric accumulators (one per driven axis), before the first sample."""
+    dtype = jnp.result_type(params.sim.dt)
+    return tuple(_metrics.init(dtype) for _ in params.axes)
+
+
+def update_metrics(params: Params, accs: tuple, outputs: StepOutputs) -> tuple:
+    """Fold one `step`'s outputs into the accumulators."""
+    return tuple(_metrics.update(acc, params.sim, outputs, k) for k, acc in enumerate(accs))
+
+
+def finalize_metrics(params: Params, accs: tuple) -> dict:
+    """``{axis: {metric: value}}`` from the accumulators after the last sample."""
+    return {
+        name: _metrics.finalize(
+            acc, params.sim, CONTROLLERS[params.axis(name).controller].has_observer
+        )
+        for name, acc in zip(params.axes, accs)
+    }
 
 
 def _divisor_near(n: int, target: float) -> int:
@@ -278,53 +254,64 @@ def _divisor_near(n: int, target: float) -> int:
     return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: (abs(d - target), d))
 
 
+def _block_size(n_rate: int, checkpoint: bool, window: int) -> int:
+    if window:
+        return min(window, n_rate)
+    if checkpoint:
+        return _divisor_near(n_rate, n_rate**0.5)
+    # The largest size up to NOISE_BLOCK that divides n_rate: one loop body (a tail block
+    # would compile the whole step twice).
+    return max(d for d in range(1, min(NOISE_BLOCK, n_rate) + 1) if n_rate % d == 0)
+
+
 def _simulate(
-    params: Params, trace_every: int | None = None, checkpoint: bool = False
+    params: Params, trace_every: int | None = None, checkpoint: bool = False, window: int = 0
 ) -> SimResult:
     params = loop_params(params)
     sim = params.sim
-    key = jax.random.key(sim.seed)
 
-    def body(carry, xs):
-        return carried_step(params, carry, StepInputs(*xs))
+    def sample(carry, inputs):
+        state, accs = carry
+        state, out = step(params, state, inputs)
+        return (state, update_metrics(params, accs, out)), out
 
-    def metrics_only(carry, xs):
-        return body(carry, xs)[0], None
+    def metrics_only(carry, inputs):
+        return sample(carry, inputs)[0], None
 
     if checkpoint:
         # Reverse mode stores what each scan iteration needs for its backward pass. With
-        # every step rematerialized, the rate samples in blocks of ~sqrt(n_rate) and each
-        # block rematerialized too, the backward pass keeps one carry per block plus one
-        # per step of the block being differentiated: memory ~2 sqrt(n_rate) carries per
-        # variant instead of n_rate full steps, for about one more forward pass of work.
+        # every step rematerialized, the samples in blocks and each block rematerialized
+        # too, it keeps one carry per block plus one per step of the block being
+        # differentiated, for about one more forward pass of work.
         metrics_only = jax.checkpoint(metrics_only)
 
     def block(carry, first, count, keep):
-        """``count`` rate samples from ``first``; ``keep`` returns their outputs."""
-        xs = (first + jnp.arange(count), _gyro_noise(params, key, first, count))
+        """``count`` rate samples from ``first``; ``keep`` returns their outputs. The
+        gyro draws of the block are drawn as one vectorized call."""
+        if window:  # truncated sensitivity: the state's tangent restarts at each block
+            carry = (jax.lax.stop_gradient(carry[0]), carry[1])
+        inputs = jax.vmap(lambda i: step_inputs(params, i))(first + jnp.arange(count))
         if keep:
-            return jax.lax.scan(body, carry, xs)
-        return jax.lax.scan(metrics_only, carry, xs)[0], None
+            return jax.lax.scan(sample, carry, inputs)
+        return jax.lax.scan(metrics_only, carry, inputs)[0], None
 
-    carry = init_carry(params)
+    carry = (init_state(params), init_metrics(params))
     if trace_every is None:
-        if checkpoint:
-            size = _divisor_near(sim.n_rate, sim.n_rate**0.5)
-        else:
-            # The largest block size up to NOISE_BLOCK that divides n_rate: one loop body
-            # (a separate tail block would compile the whole step twice).
-            size = max(d for d in range(1, min(NOISE_BLOCK, sim.n_rate) + 1) if sim.n_rate % d == 0)
+        size = _block_size(sim.n_rate, checkpoint, window)
+        n_blocks, rest = divmod(sim.n_rate, size)
 
         def outer(c, first):
             return block(c, first, size, False)
 
         if checkpoint:
             outer = jax.checkpoint(outer)
-        carry, _ = jax.lax.scan(outer, carry, size * jnp.arange(sim.n_rate // size))
+        carry, _ = jax.lax.scan(outer, carry, size * jnp.arange(n_blocks))
+        if rest:  # only a window that does not divide the horizon leaves a tail
+            carry, _ = block(carry, n_blocks * size, rest, False)
         traces = None
     else:
-        if checkpoint:
-            raise ValueError("checkpoint=True is for gradients of the metrics: no traces")
+        if checkpoint or window:
+            raise ValueError("checkpoint and window are for gradients of the metrics: no traces")
         if sim.n_rate % trace_every:
             raise ValueError(f"trace_every={trace_every} must divide n_rate={sim.n_rate}")
 
@@ -335,16 +322,14 @@ def _simulate(
         carry, traces = jax.lax.scan(
             traced_block, carry, trace_every * jnp.arange(sim.n_rate // trace_every)
         )
-    state, accs, _ = carry
-    metrics = {
-        name: _metrics.finalize(acc, sim, CONTROLLERS[params.axis(name).controller].has_observer)
-        for name, acc in zip(params.axes, accs)
-    }
-    return SimResult(metrics, traces, state)
+    state, accs = carry
+    return SimResult(finalize_metrics(params, accs), traces, state)
 
 
-simulate = jax.jit(_simulate, static_argnames=("trace_every", "checkpoint"))
-simulate.__doc__ = """Simulate one variant over the horizon (jit-compiled).
+_STATIC = ("trace_every", "checkpoint", "window")
+simulate = jax.jit(_simulate, static_argnames=_STATIC)
+simulate.__doc__ = """Simulate one variant over the horizon (jit-compiled): `step` scanned
+over every rate sample with `update_metrics` folded in.
 
 Args:
     params: a `Params` pytree (see `load_config`).
@@ -353,18 +338,22 @@ Args:
     checkpoint: rematerialize the loop in reverse-mode autodiff (``jax.grad``), so that
         memory grows with the square root of the horizon instead of linearly, at about
         one more forward pass of work. Same results; metrics only (no traces).
+    window: for gradients of a loop too chaotic to differentiate over the whole
+        horizon: the state's tangent is dropped every ``window`` rate samples, so each
+        parameter's effect is followed for that long only (a truncated sensitivity).
+        The values are unchanged; ``0`` (default) gives the exact derivative.
 Returns:
     `SimResult` with ``metrics[axis][name]``, ``traces`` and the final loop state.
 """
 
 
-@functools.partial(jax.jit, static_argnames=("trace_every", "checkpoint"))
+@functools.partial(jax.jit, static_argnames=_STATIC)
 def simulate_batch(
-    params: Params, trace_every: int | None = None, checkpoint: bool = False
+    params: Params, trace_every: int | None = None, checkpoint: bool = False, window: int = 0
 ) -> SimResult:
     """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
 
     With several jax devices the variants are split over them; where XLA compiles the loop
     as one kernel, they run in cache-sized passes (`_devices.map_variants`)."""
-    fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint)
+    fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint, window=window)
     return _devices.map_variants(fn, params)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos import _loop
+from jaxlos._fast import anchor
 
 CONFIGS = jaxlos.shipped_configs()
 CASE1, CASE2 = CONFIGS / "case1.toml", CONFIGS / "case2.toml"
@@ -300,7 +300,7 @@ def test_float32_close_to_float64(batch_run):
 @pytest.fixture(scope="module")
 def two_axis():
     """Case 1's base motion on the closed-loop 2-DOF gimbal (PID on yaw, SOSMC+FTDO on
-    pitch, the paper's dJ_A), 40 rate-loop samples (more than `_loop.REANCHOR`); and the
+    pitch, the paper's dJ_A), 40 rate-loop samples (more than `anchor.REANCHOR`); and the
     jitted public step."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # dJ_A triangle-inequality warning (test_config)
@@ -334,23 +334,32 @@ def test_jit_step_equals_eager_step(two_axis, x64):
     _leaves_close(jitted, eager, **_tol(x64), what="jit vs eager")
 
 
-def test_scanning_the_public_step_reproduces_simulate(two_axis, x64):
-    """A user loop over make_step() gives simulate's traces and final state (noise at
-    zero, so the inputs' noise draws do not matter). `step` anchors its sin/cos afresh
-    at every sample, simulate carries them and re-anchors every `_loop.REANCHOR`
-    samples: the two agree to rounding."""
-    p, step = two_axis
-    assert p.sim.n_rate > _loop.REANCHOR
-    p = jaxlos.with_values(p, {"sim.gyro_std": 0.0})
-    state = jaxlos.init_state(p)
-    outs = []
-    for k in range(p.sim.n_rate):
-        state, out = step(p, state, _inputs(k, np.zeros(2)))
-        outs.append(out)
-    mine = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *outs)
+def test_scanning_the_public_step_reproduces_simulate_bit_for_bit(two_axis, x64):
+    """A user's scan of the public step, with `step_inputs` and the metric updates, gives
+    simulate's metrics and final state to the bit, and its traces to rounding (gyro noise
+    on, more samples than the anchor's re-anchoring period). As in `simulate`, the params
+    are an argument of the jitted function: closed over, XLA would fold them as constants
+    and round differently."""
+    p, _ = two_axis
+    assert p.sim.n_rate > anchor.REANCHOR
+
+    @jax.jit
+    def user_loop(p):
+        def body(carry, index):
+            state, accs = carry
+            state, out = jaxlos.step(p, state, jaxlos.step_inputs(p, index))
+            return (state, jaxlos.update_metrics(p, accs, out)), out
+
+        carry = (jaxlos.init_state(p), jaxlos.init_metrics(p))
+        (state, accs), outs = jax.lax.scan(body, carry, jnp.arange(p.sim.n_rate))
+        return jaxlos.finalize_metrics(p, accs), outs, state
+
+    metrics, outs, state = user_loop(p)
     result = jaxlos.simulate(p, trace_every=1)
-    _leaves_close(mine, result.traces, **_tol(x64), what="traces")
-    _leaves_close(state, result.final_state, **_tol(x64), what="final state")
+    for mine, ref in ((metrics, result.metrics), (state, result.final_state)):
+        for a, b in zip(jax.tree_util.tree_leaves(mine), jax.tree_util.tree_leaves(ref)):
+            np.testing.assert_array_equal(a, b)
+    _leaves_close(outs, result.traces, **_tol(x64), what="traces")
     assert set(result.metrics) == {"yaw", "pitch"}
 
 

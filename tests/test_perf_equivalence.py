@@ -1,15 +1,16 @@
 """The speed-motivated rewrites equal the straightforward forms they replace.
 
-- `_numerics.sin_cos` / `_numerics.cbrt` (vectorizable) against ``jnp.sin``/``jnp.cos``/
+- `_fast.sin_cos` / `_fast.cbrt` (vectorizable) against ``jnp.sin``/``jnp.cos``/
   ``jnp.cbrt`` (libm), values and derivatives;
 - the hand-differentiated gimbal kinematics and the closed-form mass matrix against the
   autodiff forms (``jax.jvp`` of eq. 1, ``jax.jacfwd`` of the rows);
 - the block-wise gyro noise against one draw per sample;
-- the RK4 stages' sin/cos rotated from the current-loop period's start (`_plant.Anchor`,
-  `_numerics.sin_cos_near`, signals at ``t + tau``) against evaluating each stage anew;
-- `_numerics.computed_together` (several values from one fused loop) against its inputs.
+- the RK4 stages' sin/cos rotated from the current-loop period's start (`_fast.anchor`,
+  `_fast.sin_cos_near`, signals given their sines) against evaluating each stage anew;
+- `_fast.computed_together` (several values from one fused loop) against its inputs.
 """
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -19,7 +20,8 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos import _gimbal, _loop, _numerics, _params, _plant, _signals
+from jaxlos import _fast, _gimbal, _loop, _numerics, _params, _plant, _signals
+from jaxlos._fast import anchor
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -38,7 +40,7 @@ def _dtype():
 def test_sin_cos_matches_libm(scale):
     dtype = _dtype()
     x = np.random.default_rng(0).uniform(-scale, scale, 20000).astype(dtype)
-    s, c = jax.jit(_numerics.sin_cos)(x)
+    s, c = jax.jit(_fast.sin_cos)(x)
     ref_s, ref_c = np.sin(x.astype(np.float64)).astype(dtype), np.cos(x.astype(np.float64))
     assert _ulps(s, ref_s).max() <= 2
     assert _ulps(c, ref_c.astype(dtype)).max() <= 2
@@ -47,13 +49,13 @@ def test_sin_cos_matches_libm(scale):
 def test_sin_cos_special_values_and_derivative():
     dtype = _dtype()
     x = jnp.asarray([0.0, np.pi / 2, -np.pi, np.inf, np.nan], dtype)
-    s, c = _numerics.sin_cos(x)
+    s, c = _fast.sin_cos(x)
     np.testing.assert_allclose(s[:3], [0.0, 1.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(c[:3], [1.0, 0.0, -1.0], atol=1e-6)
     assert np.all(np.isnan(s[3:])) and np.all(np.isnan(c[3:]))
     t = jnp.asarray(0.7, dtype)
-    ds = jax.grad(lambda v: _numerics.sin_cos(v)[0])(t)
-    dc = jax.grad(lambda v: _numerics.sin_cos(v)[1])(t)
+    ds = jax.grad(lambda v: _fast.sin_cos(v)[0])(t)
+    dc = jax.grad(lambda v: _fast.sin_cos(v)[1])(t)
     np.testing.assert_allclose([ds, dc], [np.cos(0.7), -np.sin(0.7)], rtol=1e-6)
 
 
@@ -62,11 +64,11 @@ def test_cbrt_matches_libm():
     rng = np.random.default_rng(1)
     decades = 300 if dtype == np.float64 else 37
     x = (10.0 ** rng.uniform(-decades, decades, 20000) * rng.choice([-1, 1], 20000)).astype(dtype)
-    y = jax.jit(_numerics.cbrt)(x)
+    y = jax.jit(_fast.cbrt)(x)
     assert _ulps(y, np.cbrt(x.astype(np.float64)).astype(dtype)).max() <= 3
     special = jnp.asarray([0.0, -0.0, np.inf, -np.inf, np.nan, -8.0], dtype)
-    np.testing.assert_array_equal(_numerics.cbrt(special), np.cbrt(np.asarray(special)))
-    g = jax.grad(_numerics.cbrt)(jnp.asarray(8.0, dtype))
+    np.testing.assert_array_equal(_fast.cbrt(special), np.cbrt(np.asarray(special)))
+    g = jax.grad(_fast.cbrt)(jnp.asarray(8.0, dtype))
     np.testing.assert_allclose(g, 1.0 / 12.0, rtol=1e-6)
 
 
@@ -101,12 +103,12 @@ def test_sign_and_root_is_sign_and_spow(eps):
     dtype = _dtype()
     x = jnp.asarray(np.concatenate([np.linspace(-3.0, 3.0, 101), [1e-9, -1e-7]]), dtype)
     e = jnp.asarray(eps, dtype)
-    sgn, root = _numerics.sign_and_root(x, e)
+    sgn, root = _fast.sign_and_root(x, e)
     np.testing.assert_array_equal(sgn, _numerics.sign(x, e))
     want = np.asarray(_numerics.spow(x, 0.5, e))
     assert _ulps(root, want).max() <= 2
     for k, ref in ((0, lambda x: _numerics.sign(x, e)), (1, lambda x: _numerics.spow(x, 0.5, e))):
-        grad = jax.vmap(jax.grad(lambda x, k=k: _numerics.sign_and_root(x, e)[k]))(x)
+        grad = jax.vmap(jax.grad(lambda x, k=k: _fast.sign_and_root(x, e)[k]))(x)
         assert np.all(np.isfinite(np.asarray(grad)))
         np.testing.assert_allclose(grad, jax.vmap(jax.grad(ref))(x), rtol=8 * np.finfo(dtype).eps)
 
@@ -118,22 +120,22 @@ def test_computed_together_returns_its_inputs_from_one_loop():
     rng = np.random.default_rng(5)
     a, b = (jnp.asarray(rng.normal(size=(3, 7)) * 10.0 ** rng.uniform(-8, 8, (3, 7)), dtype)
             for _ in range(2))  # fmt: skip
-    for f in (jax.jit(_numerics.computed_together), jax.vmap(_numerics.computed_together)):
+    for f in (jax.jit(_fast.computed_together), jax.vmap(_fast.computed_together)):
         u, v = f(a, b)
         np.testing.assert_array_equal(u, a)
         np.testing.assert_array_equal(v, b)
-    _, (du, dv) = jax.jvp(_numerics.computed_together, (a, b), (2.0 * a, -b))
+    _, (du, dv) = jax.jvp(_fast.computed_together, (a, b), (2.0 * a, -b))
     np.testing.assert_array_equal(du, 2.0 * a)
     np.testing.assert_array_equal(dv, -b)
 
     def loss(x, y):
-        u, v = _numerics.computed_together(x * y, x + y)
+        u, v = _fast.computed_together(x * y, x + y)
         return jnp.sum(3.0 * u - v)
 
     gx, gy = jax.grad(loss, argnums=(0, 1))(a, b)
     np.testing.assert_allclose(gx, 3.0 * b - 1.0, rtol=4 * np.finfo(dtype).eps)
     np.testing.assert_allclose(gy, 3.0 * a - 1.0, rtol=4 * np.finfo(dtype).eps)
-    hlo = jax.jit(lambda x, y: _numerics.computed_together(x * y, x + y)).lower(a, b)
+    hlo = jax.jit(lambda x, y: _fast.computed_together(x * y, x + y)).lower(a, b)
     text = hlo.compile().as_text()
     assert re.search(r"\(f(32|64)\[3,7\]\S*, f(32|64)\[3,7\]\S*\) reduce\(", text)
 
@@ -145,10 +147,10 @@ def test_computed_together_leaves_multi_output_fusion_to_xla(monkeypatch):
     monkeypatch.setenv(
         "XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion=true"
     )
-    text = jax.jit(lambda a: _numerics.computed_together(a * 2.0, a + 1.0)).lower(x).as_text()
+    text = jax.jit(lambda a: _fast.computed_together(a * 2.0, a + 1.0)).lower(x).as_text()
     assert "reduce" not in text
     monkeypatch.setenv("XLA_FLAGS", "")
-    text = jax.jit(lambda a: _numerics.computed_together(a * 2.0, a + 1.0)).lower(x).as_text()
+    text = jax.jit(lambda a: _fast.computed_together(a * 2.0, a + 1.0)).lower(x).as_text()
     assert "reduce" in text
 
 
@@ -156,9 +158,9 @@ def test_sin_cos_near_matches_libm_within_its_range():
     dtype = _dtype()
     rng = np.random.default_rng(4)
     x0 = rng.uniform(-1e3, 1e3, 20000).astype(dtype)
-    d = _numerics.SMALL_ANGLE
+    d = _fast.SMALL_ANGLE
     x = (x0 + rng.uniform(-d, d, 20000)).astype(dtype)
-    s, c = jax.jit(_numerics.sin_cos_near)(x, x0, _numerics.sin_cos(x0))
+    s, c = jax.jit(_fast.sin_cos_near)(x, x0, _fast.sin_cos(x0))
     # |sin| and |cos| <= 1: the rotation's rounding is absolute, a few eps
     eps = np.finfo(dtype).eps
     np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), rtol=0, atol=2 * eps)
@@ -167,7 +169,7 @@ def test_sin_cos_near_matches_libm_within_its_range():
     x0, x = jnp.asarray(0.3, dtype), jnp.asarray(0.5, dtype)
 
     def f(a, a0):
-        return _numerics.sin_cos_near(a, a0, _numerics.sin_cos(a0))[0]
+        return _fast.sin_cos_near(a, a0, _fast.sin_cos(a0))[0]
 
     np.testing.assert_allclose(jax.grad(f, argnums=(0, 1))(x, x0), [np.cos(0.5), 0.0], atol=1e-6)
 
@@ -181,23 +183,23 @@ def _signal(dtype):
 
 
 @pytest.mark.parametrize("tau", [0.0, 2.5e-5, 5e-5, 1e-4])
-def test_signals_at_an_offset_equal_signals_at_that_time(tau, x64):
-    """value, rate and integral at ``t + tau``, with the sines reduced at ``t`` (given or
-    not), equal those evaluated at ``t + tau`` directly; also across a step's ramp."""
+def test_signals_given_their_sines_equal_signals_computed_afresh(tau, x64):
+    """value, rate and integral at ``t + tau`` with the sines' (sin, cos) and rates given,
+    rotated from ``t`` as the loop does (`_fast.anchor`), equal those computed at ``t + tau``
+    directly; also across a step's ramp."""
     dtype = _dtype()
     sig = _signal(dtype)
     tol = dict(rtol=1e-12, atol=1e-12) if x64 else dict(rtol=2e-5, atol=2e-5)
     for t in (0.0093, 0.0121, 0.31):
         t_ = jnp.asarray(t, dtype)
         end = jnp.asarray(t + tau, dtype)
-        sc = _signals.sines_at(sig, t_)
-        for given in (None, sc):
-            v, r = _signals.value_and_rate(sig, t_, tau, given)
-            v_ref, r_ref = _signals.value_and_rate(sig, end)
-            np.testing.assert_allclose([v, r / 1e3], [v_ref, r_ref / 1e3], **tol)
-            np.testing.assert_allclose(
-                _signals.integral(sig, t_, tau, given), _signals.integral(sig, end), **tol
-            )
+        sc, rates = anchor._rotated(sig, _signals.sine_phases(sig, t_), tau)
+        v, r = _signals.value_and_rate(sig, end, sc, rates)
+        v_ref, r_ref = _signals.value_and_rate(sig, end)
+        np.testing.assert_allclose([v, r / 1e3], [v_ref, r_ref / 1e3], **tol)
+        np.testing.assert_allclose(
+            _signals.integral(sig, end, sc), _signals.integral(sig, end), **tol
+        )
 
 
 @pytest.mark.parametrize("mode", ["pitch", "two_axis"])
@@ -205,7 +207,7 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
     """The stage form (joint angles and sines rotated from an `Anchor` at the period start)
     gives the accelerations and kinematics of evaluating the stage's time and state from
     scratch: Case 1 (base sines, prescribed yaw ramp) with a 450 Hz load sine, a state
-    moved from the anchor's by up to `_numerics.SMALL_ANGLE`."""
+    moved from the anchor's by up to `_fast.SMALL_ANGLE`."""
     dtype = _dtype()
     over = {"sim.mode": mode, "pitch.load_torque": {"sines": [{"amp": 0.3, "freq_hz": 450.0}]}}
     params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case1.toml", over), dtype)
@@ -213,15 +215,16 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
     rng = np.random.default_rng(5)
     vec = lambda scale: tuple(jnp.asarray(rng.normal() * scale, dtype) for _ in range(n))  # noqa: E731
     x0 = _plant.PlantState(vec(2.0), vec(3.0), vec(0.5), vec(2.0))
-    d = _numerics.SMALL_ANGLE
+    d = _fast.SMALL_ANGLE
     moved = tuple(a + jnp.asarray(rng.uniform(-d, d), dtype) for a in x0.angle)
     x = _plant.PlantState(moved, vec(3.0), vec(0.5), vec(2.0))
     t = jnp.asarray(1.004, dtype)  # on the yaw ramp
-    anchor = _plant.anchor_at(params, t, x0)
+    start = anchor.at(params, t, x0)
     tol = dict(rtol=1e-12, atol=1e-10) if x64 else dict(rtol=1e-4, atol=1e-4)
     for tau in (2.5e-5, 5e-5):
-        acc, kin = _plant.mechanics(params, t, x, tau, anchor)
-        acc_ref, kin_ref = _plant.mechanics(params, jnp.asarray(1.004 + tau, dtype), x)
+        acc, kin = _plant.mechanics(params, x, *anchor.stage(params, t, tau, x, start))
+        exo = _plant.exogenous(params, jnp.asarray(1.004 + tau, dtype))
+        acc_ref, kin_ref = _plant.mechanics(params, x, exo)
         np.testing.assert_allclose(acc, acc_ref, **tol)
         for name in ("omega_k", "omega_a", "domega_k", "domega_a"):
             np.testing.assert_allclose(getattr(kin, name), getattr(kin_ref, name), **tol)
@@ -229,8 +232,8 @@ def test_anchored_mechanics_equal_fresh_mechanics(mode, x64):
 
 @pytest.mark.parametrize("mode", ["pitch", "two_axis"])
 def test_anchor_after_a_period_equals_a_fresh_anchor(mode, x64):
-    """`_plant.anchor_after` (the anchor rotated over one current-loop period) equals
-    `_plant.anchor_at` at the period's end: Case 1's base sines and yaw ramp, a 450 Hz
+    """`anchor.advanced` (the anchor rotated over one current-loop period) equals
+    `anchor.at` at the period's end: Case 1's base sines and yaw ramp, a 450 Hz
     load sine, joint angles moved by a fast joint's change over the period."""
     dtype = _dtype()
     over = {"sim.mode": mode, "pitch.load_torque": {"sines": [{"amp": 0.3, "freq_hz": 450.0}]}}
@@ -243,40 +246,41 @@ def test_anchor_after_a_period_equals_a_fresh_anchor(mode, x64):
     dt = params.sim.dt
     x1 = _plant.PlantState(tuple(a + jnp.asarray(40.0 * dt, dtype) for a in angles), z, z, z)
     t = jnp.asarray(1.004, dtype)  # on the yaw ramp
-    after = _plant.anchor_after(params, t, _plant.anchor_at(params, t, x0), dt, x1)
-    fresh = _plant.anchor_at(params, t + dt, x1)
+    after = anchor.advanced(params, t, anchor.at(params, t, x0), dt, x1)
+    fresh = anchor.at(params, t + dt, x1)
     eps = float(np.finfo(dtype).eps)
     for field in ("angles", "trig"):
         leaves = zip(*(jax.tree_util.tree_leaves(getattr(a, field)) for a in (after, fresh)))
         for mine, ref in leaves:
             np.testing.assert_allclose(mine, ref, rtol=0, atol=4 * eps)
-    # a sine's phase 2 pi f t is itself rounded to ~eps |2 pi f t| in `anchor_at`
-    base = (params.base.p, params.base.q, params.base.r)
-    pairs = list(zip(base, after.base, fresh.base))
-    loads = tuple(params.axis(name).load for name in params.axes)
-    pairs += list(zip(loads, after.loads, fresh.loads))
-    if mode == "pitch":
-        pairs.append((params.yaw.prescribed_rate, after.yaw, fresh.yaw))
-    for sig, mine, ref in pairs:
+    # a sine's phase 2 pi f t is itself rounded to ~eps |2 pi f t| in `anchor.at`
+    for sig, mine, ref in zip(_plant.scenario_signals(params), after.sines, fresh.sines):
         phase = 2 * np.pi * float(np.max(np.asarray(sig.sine_freq), initial=0.0)) * (1.004 + dt)
         for m, r in zip(mine, ref):
             np.testing.assert_allclose(m, r, rtol=0, atol=4 * eps * (1.0 + phase))
 
 
-def test_simulate_reanchors_every_reanchor_samples():
-    """`_loop.anchor_for` keeps the carried anchor between re-anchoring samples and
-    computes it from scratch on them (a carried anchor deliberately wrong here)."""
+def test_step_reanchors_every_reanchor_samples():
+    """`step` keeps the carried anchor between re-anchoring samples and computes it from
+    scratch on them (a carried anchor deliberately wrong here)."""
     dtype = _dtype()
-    params = jaxlos.cast(jaxlos.load_config(CONFIGS / "case2.toml"), dtype)
+    params = _loop.loop_params(jaxlos.cast(jaxlos.load_config(CONFIGS / "case2.toml"), dtype))
     state = _loop.init_state(params)
     x = _plant.unstack(state.plant)
     t = lambda i: jnp.asarray(i * float(params.sim.rate_period), dtype)  # noqa: E731
-    wrong = jax.tree_util.tree_map(lambda a: a + 0.5, _plant.anchor_at(params, t(1), x))
-    n = _loop.REANCHOR
-    for index, want in ((n, _plant.anchor_at(params, t(n), x)), (n + 1, wrong)):
-        got = _loop.anchor_for(params, state, jnp.asarray(index), wrong)
-        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
-            np.testing.assert_allclose(a, b, rtol=1e-6, atol=0)
+    wrong = jax.tree_util.tree_map(lambda a: a + 0.5, anchor.at(params, t(1), x))
+    n = anchor.REANCHOR
+    noise = jnp.zeros((1,), dtype)
+
+    def rate_after(index, carried):
+        inputs = jaxlos.StepInputs(jnp.asarray(index), noise)
+        return jaxlos.step(params, dataclasses.replace(state, anchor=carried), inputs)[0].plant.rate
+
+    # on a re-anchoring sample the carried anchor is not read ...
+    np.testing.assert_array_equal(rate_after(n, wrong), rate_after(n, anchor.at(params, t(n), x)))
+    # ... between them it is
+    good = rate_after(n + 1, anchor.at(params, t(n + 1), x))
+    assert float(jnp.abs(rate_after(n + 1, wrong) - good).max()) > 1e-6
 
 
 def _random_problem(seed):
@@ -329,8 +333,8 @@ def test_block_noise_is_one_draw_per_sample():
     p = jaxlos.load_config(
         CONFIGS / "case2.toml", {"sim.horizon": 0.01, "metrics.steady_start": 0.005}
     )
-    key = jax.random.key(3)
-    block = _loop._gyro_noise(p, key, 40, 8)
+    block = jax.vmap(lambda i: jaxlos.step_inputs(p, i).gyro_noise)(40 + jnp.arange(8))
+    key = jax.random.key(p.sim.seed)
     single = jnp.stack([_loop.gyro_draws(key, i, 1, block.dtype) for i in range(40, 48)])
     np.testing.assert_array_equal(block, single)
 
@@ -359,9 +363,9 @@ def test_log_positive_matches_libm():
         [rng.uniform(0.0, 1.0, 20000), 10.0 ** rng.uniform(-decades, decades, 20000)]
     )
     x = x[x > np.finfo(dtype).tiny].astype(dtype)
-    y = jax.jit(_numerics.log_positive)(x)
+    y = jax.jit(_fast.log_positive)(x)
     assert _ulps(y, np.log(x.astype(np.float64)).astype(dtype)).max() <= 2
-    assert float(_numerics.log_positive(jnp.asarray(1.0, dtype))) == 0.0
+    assert float(_fast.log_positive(jnp.asarray(1.0, dtype))) == 0.0
 
 
 def test_numpy_benchmark_loop_is_the_jaxlos_loop(x64):

@@ -76,7 +76,7 @@ def test_forward_equals_reverse_equals_finite_differences(job, problem, evaluato
     eps = 1e-2
     loss_f, grad_f = evaluator.value_and_grad(theta, eps)
     rev = tuning.Evaluator(
-        replace(job, gradient=replace(job.gradient, mode="reverse", checkpoint_block=40)),
+        replace(job, gradient=replace(job.gradient, mode="reverse")),
         problem.train, problem.tuned, problem.axes, problem.dtype,
     )  # fmt: skip
     rev.scales = evaluator.scales

@@ -17,6 +17,5 @@ from ._job import parse_job as parse_job
 from ._params import TunedGains as TunedGains
 from ._problem import Problem as Problem
 from ._problem import prepare as prepare
-from ._rollout import rollout as rollout
 from ._train import Result as Result
 from ._tune import tune as tune

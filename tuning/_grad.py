@@ -21,10 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import chunk_size, map_variants, split_chunks
+from jaxlos import chunk_size, map_variants, simulate, split_chunks
 
 from ._objective import objective_and_cotangent, objective_batch
-from ._rollout import rollout
 
 
 def has_current_eps(params) -> bool:
@@ -53,14 +52,13 @@ class Static:
     axes: tuple
     window: int = 0
     checkpoint: bool = False
-    checkpoint_block: int = 0
 
 
 def _terms(theta, p1, static: Static):
     """Raw objective metrics ``(A, T)`` of one variant at gains ``theta`` (the variant's
     own smoothing widths, ``p1.sim.eps``, apply)."""
     p = static.tuned.apply(p1, theta)
-    m = rollout(p, static.window, static.checkpoint, static.checkpoint_block)
+    m = simulate(p, window=static.window, checkpoint=static.checkpoint).metrics
     dtype = theta.dtype
     return jnp.stack(
         [jnp.stack([m[a][name].astype(dtype) for name in static.metrics]) for a in static.axes]
@@ -133,12 +131,10 @@ class Evaluator:
         self._cache = {}
 
     def static(self, kind: str, group) -> Static:
-        g = self.job.gradient
         if kind == "forward":
             return Static(self.tuned, self.metrics, self.axes, group.window)
         if kind == "reverse":
-            return Static(self.tuned, self.metrics, self.axes, group.window, True,
-                          g.checkpoint_block)  # fmt: skip
+            return Static(self.tuned, self.metrics, self.axes, group.window, True)
         return Static(self.tuned, self.metrics, self.axes)
 
     def smoothed(self, group, eps):

@@ -98,7 +98,6 @@ class Optimizer:
 class Gradient:
     mode: str  # "forward" | "reverse"
     window: int  # rate-loop samples a tangent is carried for (0: the whole horizon)
-    checkpoint_block: int  # reverse mode: samples per checkpointed block (0: sqrt rule)
     memory_budget_mb: float
     robust: bool  # forward mode: clip each variant's share of the gradient, drop NaN ones
     clip_factor: float  # ... at this multiple of the median share
@@ -333,7 +332,6 @@ def _gradient(root: _Reader) -> Gradient:
     out = Gradient(
         mode=g.string("mode", "forward", ("forward", "reverse")),
         window=int(g.number("window", 20, nonnegative=True, integer=True)),
-        checkpoint_block=int(g.number("checkpoint_block", 0, nonnegative=True, integer=True)),
         memory_budget_mb=float(g.number("memory_budget_mb", 2048, positive=True)),
         robust=g.boolean("robust", True),
         clip_factor=float(g.number("clip_factor", 3.0, positive=True)),
@@ -376,10 +374,10 @@ def _set(root: _Reader, name, seed, variants, horizon) -> SetSpec:
     s.done()
     return out
 
-    """``key -> jaxlos.Draw``: ``"plant.inertia_scale" = [0.85, 1.15]`` (uniform) or a
-    table ``{ dist = "log_uniform", low, high }`` (the schema of sweep specs' draws)."""
 
 def _draws(r: _Reader) -> dict:
+    """``key -> jaxlos.Draw``: ``"plant.inertia_scale" = [0.85, 1.15]`` (uniform) or a
+    table ``{ dist = "log_uniform", low, high }`` (the schema of sweep specs' draws)."""
     out = {}
     for key, spec in r.table.items():
         r.used.add(key)

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .._numerics import cbrt, sign, spow
+from .._fast import cbrt
+from .._numerics import sign, spow
 
 
 @jax.tree_util.register_dataclass

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .._numerics import sign_and_root
+from .._fast import sign_and_root
 from . import _ftdo
 from ._base import Controller, integrate_conditionally, saturate
 

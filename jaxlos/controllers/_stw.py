@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import jax
 
-from .._numerics import computed_together, sign_and_root
+from .._fast import computed_together, sign_and_root
 
 
 @jax.tree_util.register_dataclass
