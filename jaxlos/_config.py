@@ -140,42 +140,51 @@ def _check_inertia(r: _Reader, name, J):
         )
 
 
-def _signal(r: _Reader, name, default_const=0.0, scale=1.0) -> _signals.Signal:
+def _signal(r: _Reader, name, default_const=0.0, scale=1.0, chirps=True) -> _signals.Signal:
     """A signal table: ``{const = c, steps = [{amp, t0, rise}], sines = [{amp, freq_hz,
-    phase_deg}]}``; ``scale`` converts the amplitudes (deg/s -> rad/s)."""
+    phase_deg}], chirps = [{amp, f0_hz, f1_hz, duration, t0}]}``; ``scale`` converts the
+    amplitudes (deg/s -> rad/s). ``chirps=False`` where a closed-form integral is needed."""
     if not r.has(name):
         r.used.add(name)
         return _signals.constant(default_const * scale)
     s = r.sub(name)
     const = s.number("const", 0.0) * scale
-    steps, sines = [], []
-    for kind, rows in (("steps", steps), ("sines", sines)):
+    rows = {"steps": [], "sines": [], "chirps": []}
+    for kind, found in rows.items():
         items = s.raw(kind, [])
         if not isinstance(items, list):
             raise s.error(kind, "a list of tables", items)
+        if kind == "chirps" and items and not chirps:
+            raise s.error(kind, "no chirps here (the angle needs a closed-form integral)", items)
         for i, item in enumerate(items):
             t = _Reader(r.source, item, f"{s.key(kind)}.{i}.")
             if kind == "steps":
-                rows.append(
+                found.append(
                     (t.number("amp") * scale, t.number("t0", 0.0, nonnegative=True),
                      t.number("rise", 0.01, positive=True))
                 )  # fmt: skip
-            else:
-                rows.append(
+            elif kind == "sines":
+                found.append(
                     (t.number("amp") * scale, t.number("freq_hz", nonnegative=True),
                      t.number("phase_deg", 0.0) * DEG)
+                )  # fmt: skip
+            else:
+                found.append(
+                    (t.number("amp") * scale, t.number("f0_hz", nonnegative=True),
+                     t.number("f1_hz", nonnegative=True), t.number("t0", 0.0, nonnegative=True),
+                     t.number("duration", positive=True))
                 )  # fmt: skip
             t.done()
     s.done()
 
-    def columns(rows, n):
-        if not rows:
+    def columns(found, n):
+        if not found:
             return [np.zeros((0,))] * n
-        cols = list(zip(*rows))
+        cols = list(zip(*found))
         return [np.stack(np.broadcast_arrays(*c), axis=-1) for c in cols]
 
-    step_cols, sine_cols = columns(steps, 3), columns(sines, 3)
-    return _signals.Signal(np.asarray(const), *step_cols, *sine_cols)
+    cols = [columns(rows[k], n) for k, n in (("steps", 3), ("sines", 3), ("chirps", 5))]
+    return _signals.Signal(np.asarray(const), *cols[0], *cols[1], *cols[2])
 
 
 def _gains(r: _Reader, spec):
@@ -208,7 +217,7 @@ def _axis(r: _Reader, name, motor: Motor, default_ref) -> Axis:
         friction=a.number("friction", FRICTION, nonnegative=True),
         reference=_signal(a, "reference_deg_s", default_ref, DEG),
         load=_signal(a, "load_torque"),
-        prescribed_rate=_signal(a, "prescribed_rate_deg_s", 0.0, DEG),
+        prescribed_rate=_signal(a, "prescribed_rate_deg_s", 0.0, DEG, chirps=False),
         controller=controller,
     )
     a.done()
