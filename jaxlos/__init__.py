@@ -39,6 +39,7 @@ from ._params import Params as Params
 from ._params import batch as batch
 from ._params import cast as cast
 from ._params import with_values as with_values
+from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
 from ._signals import Signal as Signal
 from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS

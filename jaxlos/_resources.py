@@ -15,3 +15,13 @@ def shipped_configs() -> Path:
     if not isinstance(folder, Path):  # e.g. imported from a zip: configs are read as files
         raise RuntimeError(f"jaxlos' configs are not a folder on disk ({folder!r})")
     return folder
+
+
+def find_config(path) -> Path:
+    """``path`` if it exists, else the shipped config of that file name if there is one
+    (so ``jaxlos sweep sweep_load.toml`` works from any folder), else ``path`` (whose
+    reader then reports it missing)."""
+    path = Path(path)
+    if not path.exists() and (shipped_configs() / path.name).is_file():
+        return shipped_configs() / path.name
+    return path

@@ -11,7 +11,7 @@ import numpy as np
 from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
-from ._resources import shipped_configs
+from ._resources import find_config, shipped_configs
 from .cli import HelpFormatter
 from .controllers import CONTROLLERS
 
@@ -113,7 +113,7 @@ def _write_run(out, results, params, title):
 
 
 def cmd_simulate(args):
-    path = Path(args.config)
+    path = find_config(args.config)
     overrides = parse_set(args.set)
     table = _config.read_toml(path)
     if args.controller == "all":
@@ -236,7 +236,9 @@ def register_simulate(sub):
         "simulate", help="run one scenario config for one controller or every registered one",
         formatter_class=HelpFormatter,
     )  # fmt: skip
-    p.add_argument("config", help="scenario TOML, e.g. configs/case2.toml")
+    p.add_argument(
+        "config", help="scenario TOML, e.g. configs/case2.toml (a shipped one by its name)"
+    )
     p.add_argument(
         "--controller", choices=[*CONTROLLERS, "all"],
         help="rate controller on every axis, or all of them (default: the config's)",

@@ -4,6 +4,7 @@ anything is compiled."""
 
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -284,3 +285,13 @@ def test_one_bad_variant_in_an_array_is_reported():
         jaxlos.params_from_dict(table, "sweep.toml")
     msg = str(info.value)
     assert "sweep.toml" in msg and "'pitch.gains.k2'" in msg and "a number > 0" in msg
+
+
+def test_commands_find_a_shipped_config_by_its_name(tmp_path, monkeypatch):
+    """From any folder, a shipped config's bare name reaches it; a file of that name in
+    the folder wins; an unknown name stays as given (its reader reports it missing)."""
+    monkeypatch.chdir(tmp_path)
+    assert jaxlos.find_config("sweep_load.toml") == jaxlos.shipped_configs() / "sweep_load.toml"
+    (tmp_path / "case2.toml").write_text("[sim]\nhorizon = 0.1\n")
+    assert jaxlos.find_config("case2.toml") == Path("case2.toml")
+    assert jaxlos.find_config("nope.toml") == Path("nope.toml")

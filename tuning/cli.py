@@ -2,6 +2,7 @@
 
 Registered through the ``jaxlos.commands`` entry point (jaxlos never imports tuning)."""
 
+from jaxlos import find_config
 from jaxlos.cli import HelpFormatter
 
 from ._job import DEFAULT_JOB, load_job
@@ -31,7 +32,7 @@ def register(subparsers):
 def cmd_tune(args):
     from ._tune import tune
 
-    job = load_job(args.job)
+    job = load_job(None if args.job is None else find_config(args.job))
     _, report = tune(job, args.out, args.method, resume=args.resume, overwrite=args.overwrite,
                      progress=not args.no_progress)  # fmt: skip
     _print_summary(job, report)

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+from .._resources import find_config
 from ..cli import HelpFormatter
 
 
@@ -13,7 +14,7 @@ def cmd_sweep(args):
     overrides = {}
     if args.memory_budget_gb is not None:
         overrides["memory_budget_gb"] = args.memory_budget_gb
-    spec = load_spec(args.spec, overrides)
+    spec = load_spec(find_config(args.spec), overrides)
     out = Path(args.out or f"runs/{spec.name}")
     result = run_sweep(
         spec,
@@ -47,7 +48,9 @@ def register(sub):
         help="robustness sweep: grids / Monte Carlo over config keys, maps per controller",
         formatter_class=HelpFormatter,
     )
-    p.add_argument("spec", help="sweep spec TOML, e.g. configs/sweep_load.toml")
+    p.add_argument(
+        "spec", help="sweep spec TOML, e.g. configs/sweep_load.toml (a shipped one by its name)"
+    )
     p.add_argument("--out", help="output folder (default: runs/<spec name>)")
     p.add_argument(
         "--resume",
