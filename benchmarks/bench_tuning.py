@@ -47,7 +47,7 @@ def heldout_curve(problem, result):
         points.append((r["elapsed_s"], r["exact"], tuned.to_theta([r[n] for n in tuned.names])))
     ev = problem.evaluator("heldout")
     initial_scores(ev, tuned.init_theta())
-    held = ev.objective_of(ev.population_values(np.array([p[2] for p in points]), eps=0.0))
+    held = ev.objective_of(ev.population_values(np.array([p[2] for p in points]), 0.0))
     curve, best_train, best_held = [], np.inf, np.nan
     for (t, train, _), h in zip(points, held):
         if train < best_train:  # select = best_exact: the result if stopped here
@@ -124,13 +124,13 @@ def probe_memory(horizon: float, mode: str):
         for gi, group in enumerate(problem.train.groups):
             static = _grad.Static(problem.tuned, ev.metrics, problem.axes, group.window)
             cot = np.ones((group.size, len(problem.axes), len(ev.metrics)), ev.dtype)
-            args = (np.asarray(theta, ev.dtype), ev.smoothed(group, 1e-3), cot)
+            args = (np.asarray(theta, ev.dtype), ev.smoothed(gi, job.smoothing.factor(0, 1)), cot)
             compiled, _ = _grad._compile(_grad._reverse, static, args)
             kernels[f"reverse_plain[{gi}]"] = _grad._footprint(compiled)
     else:
-        ev.value_and_grad(theta, job.smoothing.eps_start)  # compiles
+        ev.value_and_grad(theta, job.smoothing.factor(0, 1))  # compiles
         t0 = time.perf_counter()
-        loss, grad = ev.value_and_grad(theta, job.smoothing.eps_start)
+        loss, grad = ev.value_and_grad(theta, job.smoothing.factor(0, 1))
         seconds = time.perf_counter() - t0
         finite = bool(np.isfinite(loss) and np.all(np.isfinite(grad)))
         kernels = {f"{k}[{g}]": v for (k, g), v in ev.memory.items() if k == mode}

@@ -2,7 +2,7 @@
 
 The objective: the batch mean of the steady RMS rate error of Case 2 with the six
 SOSMC+FTDO gains (k1, k2, L, lambda0, lambda1, lambda2) shared by all variants, smooth
-model (``sim.smoothing_eps = 1e-3``), a 5 deg/s reference (at 60 deg/s the command
+model (every ``[smoothing]`` width 1e-3), a 5 deg/s reference (at 60 deg/s the command
 saturates for the whole short horizon and the gradient is zero). Its gradient:
 
 - forward mode: ``jax.jacfwd`` (six tangents, memory flat in the horizon);
@@ -23,7 +23,8 @@ import numpy as np
 from . import _harness as h
 
 GAINS = ("k1", "k2", "L", "lambda0", "lambda1", "lambda2")
-OVERRIDES = {"sim.smoothing_eps": 1e-3, "pitch.reference_deg_s": {"const": 5.0}}
+SITES = ("sliding", "ftdo_0", "ftdo_1", "ftdo_2", "stw_d", "stw_q")
+OVERRIDES = {"smoothing": dict.fromkeys(SITES, 1e-3), "pitch.reference_deg_s": {"const": 5.0}}
 
 
 def _objective(checkpoint):

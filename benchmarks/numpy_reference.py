@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+SITES = ("sliding", "ftdo_0", "ftdo_1", "ftdo_2", "stw_d", "stw_q")  # jaxlos.SITES
+
 DEG = math.pi / 180.0
 
 
@@ -134,7 +136,7 @@ class Case:
     lam: tuple
     stw_k1: object
     stw_k2: object
-    eps: object
+    eps: dict  # site -> smoothing width (jaxlos.SITES)
     reference: Signal
     load: Signal
     base: tuple  # (p, q, r) Signals, rad/s
@@ -192,11 +194,11 @@ def _rk4(xp, c: Case, t, x, h, u_d, u_q):
     )
 
 
-def _stw(xp, c: Case, v, i_ref, i):
+def _stw(xp, c: Case, v, i_ref, i, eps):
     """Super-twisting current loop: u = Rs i + L (k1 |e|^1/2 sign e + v), v' = k2 sign e."""
     e = i_ref - i
-    u = c.Rs * i + c.L * (c.stw_k1 * _spow(xp, e, 0.5, c.eps) + v)
-    return u, v + c.dt * c.stw_k2 * _spow(xp, e, 0.0, c.eps)
+    u = c.Rs * i + c.L * (c.stw_k1 * _spow(xp, e, 0.5, eps) + v)
+    return u, v + c.dt * c.stw_k2 * _spow(xp, e, 0.0, eps)
 
 
 def simulate(c: Case, n_rate: int, backend=NUMPY, zeros=0.0, keep_rates=False, gyro_std=0.0):
@@ -234,19 +236,19 @@ def simulate(c: Case, n_rate: int, backend=NUMPY, zeros=0.0, keep_rates=False, g
             )
         s = ref - meas
         # eq. (9): SOSMC with the FTDO's estimate z1; the sign integral advances first.
-        base = ref_dot + a * meas + c.k1 * _spow(xp, s, 0.5, c.eps) - z1
-        sign_int = sign_int + Ts * _spow(xp, s, 0.0, c.eps)
+        base = ref_dot + a * meas + c.k1 * _spow(xp, s, 0.5, c.eps["sliding"]) - z1
+        sign_int = sign_int + Ts * _spow(xp, s, 0.0, c.eps["sliding"])
         cmd = xp.clip((base + c.k2 * sign_int) / b, -c.iq_max, c.iq_max)
         # eq. (10): Levant's differentiator on the measured rate and the applied command.
         z0 = z0 if primed else meas + z
         primed = True
-        w0 = -lam0 * c.L_obs ** (1.0 / 3.0) * _spow(xp, z0 - meas, 2.0 / 3.0, c.eps) + z1
-        w1 = -lam1 * xp.sqrt(c.L_obs) * _spow(xp, z1 - w0, 0.5, c.eps) + z2
-        w2 = -lam2 * c.L_obs * _spow(xp, z2 - w1, 0.0, c.eps)
+        w0 = -lam0 * c.L_obs ** (1.0 / 3.0) * _spow(xp, z0 - meas, 2.0 / 3.0, c.eps["ftdo_0"]) + z1
+        w1 = -lam1 * xp.sqrt(c.L_obs) * _spow(xp, z1 - w0, 0.5, c.eps["ftdo_1"]) + z2
+        w2 = -lam2 * c.L_obs * _spow(xp, z2 - w1, 0.0, c.eps["ftdo_2"])
         z0, z1, z2 = z0 + Ts * (w0 - a * meas + b * cmd), z1 + Ts * w1, z2 + Ts * w2
         for j in range(c.n_current):
-            u_d, v_d = _stw(xp, c, v_d, 0.0, x[2])
-            u_q, v_q = _stw(xp, c, v_q, cmd, x[3])
+            u_d, v_d = _stw(xp, c, v_d, 0.0, x[2], c.eps["stw_d"])
+            u_q, v_q = _stw(xp, c, v_q, cmd, x[3], c.eps["stw_q"])
             u_max = c.Udc / math.sqrt(3.0)
             mag2 = u_d * u_d + u_q * u_q
             scale = xp.where(
@@ -283,7 +285,8 @@ def case_from_params(params, index=None):
         Udc=scalar(m.Udc), iq_max=scalar(m.iq_max), k1=scalar(g.k1), k2=scalar(g.k2),
         L_obs=scalar(g.L), lam=(scalar(g.lambda0), scalar(g.lambda1), scalar(g.lambda2)),
         stw_k1=scalar(ax.current_gains.k1), stw_k2=scalar(ax.current_gains.k2),
-        eps=scalar(sim.eps), reference=signal(ax.reference), load=signal(ax.load),
+        eps={k: scalar(getattr(params.smoothing, k)) for k in SITES},
+        reference=signal(ax.reference), load=signal(ax.load),
         base=tuple(signal(s) for s in (params.base.p, params.base.q, params.base.r)),
         yaw_rate=signal(params.yaw.prescribed_rate), dt=float(np.ravel(sim.dt)[0]),
         n_current=sim.n_current, steady_start=float(np.ravel(sim.steady_start)[0]),

@@ -32,10 +32,13 @@ from ._loop import step as step
 from ._loop import step_inputs as step_inputs
 from ._loop import update_metrics as update_metrics
 from ._metrics import METRICS as METRICS
+from ._metrics import SITE_METRICS as SITE_METRICS
 from ._motor import Motor as Motor
 from ._numerics import sign as sign
 from ._numerics import spow as spow
+from ._params import SITES as SITES
 from ._params import Params as Params
+from ._params import Smoothing as Smoothing
 from ._params import batch as batch
 from ._params import cast as cast
 from ._params import with_values as with_values

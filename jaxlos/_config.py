@@ -17,7 +17,7 @@ import numpy as np
 
 from . import _signals
 from ._motor import Motor
-from ._params import MODES, Axis, Base, Params, Plant, Sim
+from ._params import MODES, SITES, Axis, Base, Params, Plant, Sim, Smoothing
 from .controllers import CONTROLLERS, STWGains, stw
 
 DEG = math.pi / 180.0
@@ -250,8 +250,18 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
     delay = int(s.number("delay_samples", 0, nonnegative=True, integer=True))
     seed = s.number("seed", 0, nonnegative=True, integer=True).astype(np.int64)
     anti_windup = s.boolean("anti_windup", False)
-    eps = s.number("smoothing_eps", 0.0, nonnegative=True)
+    if s.has("smoothing_eps"):
+        raise s.error(
+            "smoothing_eps",
+            "no single width any more: one per site in the [smoothing] table ("
+            + ", ".join(f"smoothing.{k}" for k in SITES) + ")",
+            s.table["smoothing_eps"],
+        )
     s.done()
+
+    sm = root.sub("smoothing")
+    smoothing = Smoothing(*(sm.number(k, 0.0, nonnegative=True) for k in SITES))
+    sm.done()
 
     n = root.sub("noise")
     gyro_std = n.number("gyro_std_deg_s", 0.0, nonnegative=True) * DEG
@@ -295,12 +305,12 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
     root.done()
 
     sim = Sim(
-        dt=np.asarray(1.0 / current_hz), gyro_std=gyro_std, eps=eps, seed=seed,
+        dt=np.asarray(1.0 / current_hz), gyro_std=gyro_std, seed=seed,
         **metric_values, mode=mode, n_rate=n_rate, n_current=n_current, substeps=substeps,
         delay=delay, gyro_noise=bool(np.any(gyro_std > 0)), anti_windup=anti_windup,
         circular_voltage_limit=circular,
     )  # fmt: skip
-    return Params(sim=sim, plant=plant, base=base, pitch=pitch, yaw=yaw)
+    return Params(sim=sim, plant=plant, base=base, pitch=pitch, yaw=yaw, smoothing=smoothing)
 
 
 def read_toml(path) -> dict:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from . import _devices, _metrics, _motor, _params, _plant, _signals
 from ._fast import anchor, log_positive, sin_cos
-from ._params import Params, nominal_model
+from ._params import SITES, Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
 
 NOISE_BLOCK = 32  # rate samples whose gyro noise is drawn in one vectorized call
@@ -66,6 +66,9 @@ class StepOutputs:
     d_hat: jax.Array  # disturbance estimate used at this sample (0 without observer)
     d_true: jax.Array  # smooth part of the lumped disturbance: dw/dt + a w - b i_q
     saturated: jax.Array
+    # site -> the argument of each sign / signed-power site at this sample (0 where the
+    # axis has no such site); the STW errors are those of the period's first current step
+    sites: dict
 
 
 def init_state(params: Params) -> LoopState:
@@ -105,7 +108,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
     x = anchor.attach(params, x, now)
     _, kin = _plant.mechanics(params, x, *anchor.stage(params, t, 0.0, x, now))
 
-    cmds, applied_cmds, new_axes, outs = [], [], [], []
+    cmds, applied_cmds, new_axes, outs, site_args = [], [], [], [], []
     for k, name in enumerate(params.axes):
         axis = params.axis(name)
         controller = CONTROLLERS[axis.controller]
@@ -122,11 +125,12 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
             a=a,
             period=Ts,
             iq_max=axis.motor.iq_max,
-            eps=sim.eps,
+            smoothing=params.smoothing,
             applied_cmd=pending,
             anti_windup=sim.anti_windup,
         )
         d_hat = getattr(ax.ctrl, "d_hat", jnp.zeros_like(rate))
+        site = controller.sites(axis.gains, ax.ctrl, meas) if controller.sites else {}
         cmd, ctrl = controller.step(axis.gains, ax.ctrl, meas)
         if sim.delay > 0:
             applied, queue = pending, jnp.concatenate([ax.queue[1:], cmd[None]])
@@ -148,6 +152,10 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
                 saturated=jnp.abs(cmd) >= axis.motor.iq_max,
             )
         )
+        site.update(stw_d=-x.i_d[k], stw_q=applied - x.i_q[k])
+        site_args.append({n: site.get(n, jnp.zeros_like(rate)) for n in SITES})
+
+    widths = params.smoothing
 
     def current_period(carry, j):
         x, stw_d, stw_q, start = carry
@@ -158,10 +166,11 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
             axis = params.axis(name)
             m = axis.motor
             ud, vd = stw.voltage(
-                axis.current_gains, stw_d[k], 0.0, x.i_d[k], m.Rs, m.L, sim.dt, sim.eps
+                axis.current_gains, stw_d[k], 0.0, x.i_d[k], m.Rs, m.L, sim.dt, widths.stw_d
             )
+            iq_ref = applied_cmds[k]
             uq, vq = stw.voltage(
-                axis.current_gains, stw_q[k], applied_cmds[k], x.i_q[k], m.Rs, m.L, sim.dt, sim.eps
+                axis.current_gains, stw_q[k], iq_ref, x.i_q[k], m.Rs, m.L, sim.dt, widths.stw_q
             )
             ud, uq = _motor.limit_voltage(m, ud, uq, sim.circular_voltage_limit)
             u_d.append(ud), u_q.append(uq), nd.append(vd), nq.append(vq)
@@ -184,7 +193,10 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         current_period, (x, stw_d, stw_q, now), jnp.arange(sim.n_current)
     )
     new_axes = tuple(AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue) for k, a in enumerate(new_axes))
-    outputs = StepOutputs(time=t, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]})
+    sites = {n: jnp.stack([a[n] for a in site_args]) for n in SITES}
+    outputs = StepOutputs(
+        time=t, sites=sites, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]}
+    )
     return LoopState(_plant.stack(x), new_axes, end), outputs
 
 

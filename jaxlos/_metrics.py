@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from ._params import SITES
+
 DEG = 180.0 / jnp.pi
 
 # name -> (unit, meaning); also the order of the metrics table.
@@ -29,6 +31,9 @@ METRICS = {
     "diverged": ("", "1 if the run went non-finite or past the runaway rate"),
 }
 OBSERVER_METRICS = ("dhat_rms_error", "observer_convergence_s")
+# Not in the metrics table: the steady RMS of each sign / signed-power site's argument
+# (0 for a site the axis does not have), what the tuner sizes smoothing widths from.
+SITE_METRICS = tuple(f"site_rms_{s}" for s in SITES)
 
 
 @jax.tree_util.register_dataclass
@@ -52,6 +57,7 @@ class Accumulator:
     obs_e2: jax.Array
     obs_last_out: jax.Array
     bad: jax.Array
+    site_e2: dict  # site -> sum of its argument squared over the steady window
 
 
 def init(dtype) -> Accumulator:
@@ -61,7 +67,7 @@ def init(dtype) -> Accumulator:
         n=z, iae=z, itae=z, ise=z, steady_n=z, steady_e2=z, steady_max=z, last_out=never,
         overshoot=jnp.asarray(-jnp.inf, dtype), iq2=z, tv_cmd=z, prev_cmd=z, ripple2=z,
         prev_error=z, n_sat=z,
-        obs_e2=z, obs_last_out=never, bad=jnp.zeros((), bool),
+        obs_e2=z, obs_last_out=never, bad=jnp.zeros((), bool), site_e2={s: z for s in SITES},
     )  # fmt: skip
 
 
@@ -97,6 +103,7 @@ def update(acc: Accumulator, sim, out, k: int) -> Accumulator:
         | ~jnp.isfinite(out.rate[k])
         | (jnp.abs(out.rate[k]) > sim.diverge_rate)
         | ~jnp.isfinite(cmd),
+        site_e2={s: acc.site_e2[s] + jnp.where(steady, out.sites[s][k] ** 2, 0.0) for s in SITES},
     )
 
 
@@ -128,6 +135,8 @@ def finalize(acc: Accumulator, sim, has_observer: bool) -> dict:
     if has_observer:
         m["dhat_rms_error"] = _rms(acc.obs_e2 / steady_n)
         m["observer_convergence_s"] = _settled_at(acc.obs_last_out, sim.rate_period)
+    for s in SITES:
+        m[f"site_rms_{s}"] = _rms(acc.site_e2[s] / steady_n)
     diverged = acc.bad | ~jnp.isfinite(m["rms_error_deg_s"])
     m["diverged"] = diverged
     return m

@@ -105,6 +105,28 @@ class Base:
     r: Signal
 
 
+SITES = ("sliding", "ftdo_0", "ftdo_1", "ftdo_2", "stw_d", "stw_q")
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Smoothing:
+    """Smoothing width of each sign / signed-power site of the loop (0 = exact there;
+    docs/model.md, section 9). Each is a leaf: vmapped over or changed, nothing
+    recompiles. Units are those of the site's argument."""
+
+    sliding: jax.Array  # rate sliding variable s = w_ref - w (SOSMC, FTC), rad/s
+    ftdo_0: jax.Array  # FTDO level 0, z0 - w, rad/s
+    ftdo_1: jax.Array  # FTDO level 1, z1 - v0, rad/s^2
+    ftdo_2: jax.Array  # FTDO level 2, z2 - v1, rad/s^3
+    stw_d: jax.Array  # STW d-axis current error, A
+    stw_q: jax.Array  # STW q-axis current error, A
+
+    @classmethod
+    def exact(cls, dtype=float):
+        return cls(*(np.zeros((), dtype) for _ in SITES))
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Sim:
@@ -112,7 +134,6 @@ class Sim:
 
     dt: jax.Array  # current-loop period, s
     gyro_std: jax.Array  # gyro noise std per rate sample, rad/s
-    eps: jax.Array  # smoothing width of every sign / signed power (0 = exact model)
     seed: jax.Array  # int
     steady_start: jax.Array  # s, start of the steady window of the metrics
     settle_band: jax.Array  # rad/s, settling band of the rate error
@@ -146,6 +167,7 @@ class Params:
     base: Base
     pitch: Axis
     yaw: Axis
+    smoothing: Smoothing  # per-site smoothing widths (all 0: the exact model)
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -173,7 +195,7 @@ def nominal_model(params: Params, name: str):
 
 def with_values(tree, values: dict):
     """Copy of a params pytree with leaves replaced by dotted field path, e.g.
-    ``with_values(params, {"pitch.gains.k1": k1, "sim.eps": 1e-3})``. Values are SI (the
+    ``with_values(params, {"pitch.gains.k1": k1, "smoothing.stw_q": 0.5})``. Values are SI (the
     fields of `Params`, not config keys); differentiable and jit-friendly."""
     for path, value in values.items():
         tree = _replace_path(tree, path.split("."), value, path)
@@ -260,4 +282,7 @@ def _check_one_variant(params: Params):
             )
 
 
-__all__ = ["Params", "Sim", "Plant", "Axis", "Base", "cast", "batch", "with_values", "MODES"]
+__all__ = [
+    "Params", "Sim", "Smoothing", "SITES", "Plant", "Axis", "Base", "cast", "batch",
+    "with_values", "MODES",
+]  # fmt: skip

@@ -14,7 +14,7 @@ JOB = {
     "gains": {"k1": {"lower": 2.0, "upper": 2000.0}, "L": {"lower": 0.5, "upper": 2000.0}},
     "objective": {"terms": {"rms_error_deg_s": 1.0, "chattering": 0.1},
                   "aggregate": "cvar", "cvar_level": 0.5},
-    "smoothing": {"eps_start": 1e-2, "eps_end": 1e-3},
+    "smoothing": {"factor": [1.0, 0.3]},
     "gradient": {"window": 0},
     "optimizer": {"steps": 4, "checkpoint_every": 2, "eval_every": 2},
     "cmaes": {"population": 4, "generations": 4, "checkpoint_every": 2},

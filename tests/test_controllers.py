@@ -103,7 +103,7 @@ def _measurement(rng, dtype):
         a=jnp.asarray(5.9e-4, dtype),
         period=jnp.asarray(1e-4, dtype),
         iq_max=jnp.asarray(5.0, dtype),
-        eps=jnp.zeros((), dtype),
+        smoothing=jaxlos.Smoothing.exact(dtype),
     )
 
 

@@ -396,7 +396,7 @@ def test_checkpointed_simulate_same_values_and_gradients(x64):
         {
             "sim.horizon": 0.006,
             "metrics.steady_start": 0.003,
-            "sim.smoothing_eps": 2e-3,
+            "smoothing": dict.fromkeys(jaxlos.SITES, 2e-3),
             "pitch.reference_deg_s": {"const": 5.0},
         },
     )

@@ -38,24 +38,40 @@ def evaluator(problem):
     ev = problem.evaluator()
     theta0 = problem.tuned.init_theta()
     ev.set_scales_from([v[0] for v in ev.population_values(theta0[None], 0.0)])
+    ev.set_widths_from([v[0] for v in ev.last_sites])
     return ev
 
 
-def _reference_metrics(problem, theta, eps):
-    """jaxlos.simulate_batch itself on the training batch, gains and eps set."""
-    group = problem.train.groups[0]
+def _reference_metrics(problem, theta, factor=0.0, evaluator=None):
+    """jaxlos.simulate_batch itself on the training batch, gains and widths set."""
+    params = problem.train.groups[0].params
+    if factor:
+        params = tuning.with_widths(params, {k: factor * w for k, w in evaluator.widths[0].items()})
 
     def one(p):
-        return tuning.smooth(problem.tuned.apply(p, jnp.asarray(theta, p.sim.dt.dtype)), eps)
+        return problem.tuned.apply(p, jnp.asarray(theta, p.sim.dt.dtype))
 
-    return jaxlos.simulate_batch(jax.vmap(one)(group.params)).metrics["pitch"]
+    return jaxlos.simulate_batch(jax.vmap(one)(params)).metrics["pitch"]
 
 
-@pytest.mark.parametrize("eps", [0.0, 1e-2])
-def test_rollout_is_the_simulator(problem, evaluator, eps):
+def test_widths_are_each_sites_steady_rms_per_scenario(problem, evaluator):
+    """At the starting gains on the exact model: the RMS over the variants of each site's
+    steady RMS; the sliding one is the rate error's (no gyro noise here)."""
+    ref = _reference_metrics(problem, problem.tuned.init_theta())
+    widths = evaluator.widths_by_scenario()["case2"]
+    for site in jaxlos.SITES:
+        want = float(np.sqrt(np.mean(np.asarray(ref[f"site_rms_{site}"]) ** 2)))
+        assert widths[site] == pytest.approx(want, rel=1e-6), site
+        assert widths[site] > 0, site
+    rms = np.asarray(ref["rms_error_deg_s"]) * np.pi / 180
+    assert widths["sliding"] == pytest.approx(float(np.sqrt(np.mean(rms**2))), rel=1e-6)
+
+
+@pytest.mark.parametrize("factor", [0.0, 1.0])
+def test_rollout_is_the_simulator(problem, evaluator, factor):
     theta = problem.tuned.init_theta() + 0.3
-    values = np.asarray(evaluator.population_values(theta[None], eps)[0][0])  # (B, A, T)
-    ref = _reference_metrics(problem, theta, eps)
+    values = np.asarray(evaluator.population_values(theta[None], factor)[0][0])  # (B, A, T)
+    ref = _reference_metrics(problem, theta, factor, evaluator)
     for t, name in enumerate(("rms_error_deg_s", "chattering")):
         np.testing.assert_allclose(values[:, 0, t], ref[name], rtol=1e-5 if X64 else 1e-4)
 
@@ -67,19 +83,19 @@ def test_rollout_draws_the_simulators_gyro_noise(tmp_path):
     assert problem.train.groups[0].gyro_noise
     theta = problem.tuned.init_theta()
     values = np.asarray(problem.evaluator().population_values(theta[None], 0.0)[0][0])
-    ref = _reference_metrics(problem, theta, 0.0)
+    ref = _reference_metrics(problem, theta)
     np.testing.assert_allclose(values[:, 0, 0], ref["rms_error_deg_s"], rtol=1e-5 if X64 else 1e-4)
 
 
 def test_forward_equals_reverse_equals_finite_differences(job, problem, evaluator):
     theta = problem.tuned.init_theta()
-    eps = 1e-2
+    eps = 1.0  # the homotopy factor: each site's RMS width
     loss_f, grad_f = evaluator.value_and_grad(theta, eps)
     rev = tuning.Evaluator(
         replace(job, gradient=replace(job.gradient, mode="reverse")),
         problem.train, problem.tuned, problem.axes, problem.dtype,
     )  # fmt: skip
-    rev.scales = evaluator.scales
+    rev.scales, rev.widths = evaluator.scales, evaluator.widths
     loss_r, grad_r = rev.value_and_grad(theta, eps)
     h = 1e-5 if X64 else 1e-2
     d = problem.tuned.size
@@ -111,7 +127,9 @@ def test_gradient_finite_where_the_sliding_variable_is_zero(tmp_path):
     values = ev.population_values(theta[None], 0.0)
     assert np.all(np.asarray(values[0])[..., 0] == 0.0)  # rms error exactly 0: s == 0
     ev.scales = [jnp.ones_like(values[0][0])]
-    for eps in (0.0, 1e-8, 1e-3):
+    ev.set_widths_from([v[0] for v in ev.last_sites])
+    assert ev.widths_by_scenario()["case2"]["sliding"] == 0.0  # so its width is 0 too
+    for eps in (0.0, 1e-8, 1.0):
         loss, grad = ev.value_and_grad(theta, eps)
         assert np.isfinite(loss) and np.all(np.isfinite(grad)), eps
 
@@ -253,8 +271,8 @@ def test_cli_job_writes_an_exact_model_report(tmp_path, capsys):
     exact_rms = float(np.mean(exact.metrics["pitch"]["rms_error_deg_s"]))
     reported = report["heldout"]["scenarios"]["case2"]["tuned"]["rms_error_deg_s"]["mean"]
     assert reported == pytest.approx(exact_rms, rel=1e-9 if X64 else 1e-5)
-    smoothed_params = jax.vmap(lambda p: tuning.smooth(p, 1e-3))(
-        exact_params(group.params, problem.tuned, theta)
+    smoothed_params = tuning.with_widths(
+        exact_params(group.params, problem.tuned, theta), dict.fromkeys(jaxlos.SITES, 1e-3)
     )
     smoothed = float(
         np.mean(jaxlos.simulate_batch(smoothed_params).metrics["pitch"]["rms_error_deg_s"])

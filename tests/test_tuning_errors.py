@@ -79,10 +79,27 @@ def test_log_space_needs_positive_bounds(tmp_path):
     assert e.key == "gains.k2.lower" and "log" in str(e)
 
 
-@pytest.mark.parametrize("key, value", [("eps_start", 0.0), ("eps_end", -1e-3), ("eps_end", "x")])
-def test_eps_schedule_not_positive(tmp_path, key, value):
-    e = load_error(tmp_path, _set("smoothing", key, value=value))
-    assert e.key == f"smoothing.{key}" and "> 0" in str(e)
+@pytest.mark.parametrize("value", [0.0, -1e-3, 10.5, "x", [], [1.0, 0.0], True])
+def test_homotopy_factor_out_of_range(tmp_path, value):
+    e = load_error(tmp_path, _set("smoothing", "factor", value=value))
+    assert e.key == "smoothing.factor" and "(0, 10]" in str(e)
+
+
+@pytest.mark.parametrize("key", ["eps_start", "eps_end", "schedule"])
+def test_single_eps_keys_are_refused_naming_the_new_ones(tmp_path, key):
+    e = load_error(tmp_path, _set("smoothing", key, value=1e-3))
+    assert e.key == f"smoothing.{key}" and "factor" in str(e) and "stw_q" in str(e)
+
+
+def test_explicit_widths_checked_per_site(tmp_path):
+    e = load_error(tmp_path, _set("smoothing", "widths", value={"stw_x": 1.0}))
+    assert e.key == "smoothing.widths.stw_x" and "sliding" in str(e)
+    e = load_error(tmp_path, _set("smoothing", "widths", value={"stw_q": -1.0}))
+    assert e.key == "smoothing.widths.stw_q" and ">= 0" in str(e)
+    e = load_error(tmp_path, _set("smoothing", "widths", value="max"))
+    assert e.key == "smoothing.widths" and "rms" in str(e)
+    e = load_error(tmp_path, _set("cmaes", "factor", value=11.0))
+    assert e.key == "cmaes.factor"
 
 
 @pytest.mark.parametrize("level", [0.0, -0.5, 1.5])

@@ -9,7 +9,8 @@ from ._aggregate import cvar as cvar
 from ._aggregate import mean as mean
 from ._aggregate import smooth_max as smooth_max
 from ._grad import Evaluator as Evaluator
-from ._grad import smooth as smooth
+from ._grad import exact as exact
+from ._grad import with_widths as with_widths
 from ._job import DEFAULT_JOB as DEFAULT_JOB
 from ._job import Job as Job
 from ._job import load_job as load_job

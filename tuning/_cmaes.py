@@ -2,7 +2,7 @@
 same objective and sets.
 
 CMA-ES needs no gradient, so by default it scores candidates on the exact model
-(``[cmaes] eps = 0``). pycma asks for a generation, the evaluator scores it as one
+(``[cmaes] factor = 0``). pycma asks for a generation, the evaluator scores it as one
 compiled call over (population x variants), pycma is told the scores. Candidates outside
 the bounds are projected onto them before they are scored and told (pycma clips a told
 point that its distribution would not have sampled). Same checkpoints, resume, history
@@ -81,11 +81,11 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     clock = Clock(ev, state["elapsed"])
     gens = job.cmaes.generations
     bar = _bar(job, gens, state["step"], progress)
-    eps = job.cmaes.eps
+    eps = job.cmaes.factor  # homotopy factor of the model it sees (0: exact)
 
     for k in range(state["step"], gens):
         population = tuned.project(jnp.asarray(np.asarray(es.ask()), problem.dtype))
-        fitness = ev.objective_of(ev.population_values(population, eps=eps))
+        fitness = ev.objective_of(ev.population_values(population, eps))
         finite = np.isfinite(fitness)
         if not finite.all():
             state["skipped"].append(k + 1)
@@ -102,7 +102,7 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
                    skipped=int(not finite.all()), exact=exact)  # fmt: skip
         if eps > 0 and ((k + 1) % job.optimizer.eval_every == 0 or k + 1 == gens):
             mean = np.asarray(tuned.project(jnp.asarray(es.mean, problem.dtype)))
-            exact = float(ev.objective_of(ev.population_values(mean[None], eps=0.0))[0])
+            exact = float(ev.objective_of(ev.population_values(mean[None], 0.0))[0])
             row["exact"] = exact
             if np.isfinite(exact) and exact < state["best"]:
                 state["best"], state["best_step"], best_theta = exact, k + 1, mean

@@ -21,26 +21,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import chunk_size, map_variants, simulate, split_chunks
+from jaxlos import SITE_METRICS, SITES, chunk_size, map_variants, simulate, split_chunks
 
 from ._objective import objective_and_cotangent, objective_batch
 
 
-def has_current_eps(params) -> bool:
-    """Whether this jaxlos smooths the STW current loop with its own width."""
-    return "current_eps" in type(params.sim).__dataclass_fields__
+def with_widths(params, widths: dict):
+    """``params`` (one variant or a batch) with smoothing widths ``site -> width`` (a
+    number or one per variant); sites not named keep theirs. 0 everywhere: exact."""
+    old = params.smoothing
+    dtype = old.sliding.dtype
+    values = {k: jnp.broadcast_to(jnp.asarray(v, dtype), jnp.shape(getattr(old, k)))
+              for k, v in widths.items()}  # fmt: skip
+    return replace(params, smoothing=replace(old, **values))
 
 
-def smooth(params, eps, current_eps=None):
-    """``params`` with smoothing width ``eps``. This jaxlos smooths the rate and the STW
-    current loops with one width; should a ``sim.current_eps`` appear, it gets
-    ``current_eps`` (default: ``eps``), so 0 stays the exact model everywhere."""
-    dtype = params.sim.eps.dtype
-    sim = replace(params.sim, eps=jnp.asarray(eps, dtype))
-    if has_current_eps(params):
-        ce = eps if current_eps is None else current_eps
-        sim = replace(sim, current_eps=jnp.asarray(ce, dtype))
-    return replace(params, sim=sim)
+def exact(params):
+    """``params`` with every smoothing width 0: the exact model."""
+    return with_widths(params, dict.fromkeys(SITES, 0.0))
 
 
 @dataclass(frozen=True)
@@ -56,7 +54,7 @@ class Static:
 
 def _terms(theta, p1, static: Static):
     """Raw objective metrics ``(A, T)`` of one variant at gains ``theta`` (the variant's
-    own smoothing widths, ``p1.sim.eps``, apply)."""
+    own smoothing widths, ``p1.smoothing``, apply)."""
     p = static.tuned.apply(p1, theta)
     m = simulate(p, window=static.window, checkpoint=static.checkpoint).metrics
     dtype = theta.dtype
@@ -111,8 +109,11 @@ def _population(thetas, params, static: Static):
 class Evaluator:
     """Compiled kernels for one variant set, with the objective assembled per group.
 
-    Smoothing is data: before a call, every variant's ``sim.eps`` is set to the schedule's
-    eps times its scenario's ``eps_scale`` (0 for the exact model). ``compile_s``
+    Smoothing is data: before a call, every variant's widths are set to its scenario's
+    unit widths (`set_widths_from`: each site's steady RMS on the exact model at the
+    starting gains, or the job's ``[smoothing] widths``) times the homotopy factor (0 for
+    the exact model). The population kernel also returns the site RMS metrics
+    (``last_sites``), so one exact-model call gives the scales and the widths. ``compile_s``
     accumulates compile time (reported apart); ``variant_steps`` counts current-loop
     periods simulated (each jvp lane, each checkpoint recomputation counts).
     """
@@ -123,6 +124,8 @@ class Evaluator:
         self.metrics = tuple(t.metric for t in job.objective.terms)
         self.weights = jnp.asarray([t.weight for t in job.objective.terms], dtype)
         self.scales = None  # per group: (B, A, T)
+        self.widths = None  # per group: site -> (B,) unit widths (factor 1)
+        self.last_sites = None  # per group: (P, B, A, S) site RMS of the last population
         self.budget = job.gradient.memory_budget_mb * 2**20
         self.compile_s = 0.0
         self.variant_steps = 0
@@ -135,11 +138,45 @@ class Evaluator:
             return Static(self.tuned, self.metrics, self.axes, group.window)
         if kind == "reverse":
             return Static(self.tuned, self.metrics, self.axes, group.window, True)
-        return Static(self.tuned, self.metrics, self.axes)
+        return Static(self.tuned, self.metrics + SITE_METRICS, self.axes)
 
-    def smoothed(self, group, eps):
-        """The group's batch at schedule width ``eps`` (0: the exact model)."""
-        return smooth(group.params, jnp.asarray(eps * group.eps_scale, group.params.sim.eps.dtype))
+    def smoothed(self, gi, factor):
+        """Group ``gi``'s batch at homotopy ``factor`` (0: the exact model)."""
+        params = self.vset.groups[gi].params
+        if factor == 0:
+            return exact(params)
+        if self.widths is None:
+            raise RuntimeError("smoothing widths not set: call set_widths_from first")
+        return with_widths(params, {k: factor * w for k, w in self.widths[gi].items()})
+
+    def set_widths_from(self, sites: list):
+        """Unit widths per group from site RMS values ``(B, A, S)`` at the starting gains
+        on the exact model: per scenario, the RMS over its variants and the objective's
+        axes; or the job's explicit ``[smoothing] widths``."""
+        given = self.job.smoothing.widths
+        out = []
+        for group, v in zip(self.vset.groups, sites):
+            v = np.asarray(v, dtype=float)
+            w = {k: np.zeros(group.size) for k in SITES}
+            for start, stop in group.slices:
+                for j, k in enumerate(SITES):
+                    if given is not None:
+                        w[k][start:stop] = given[k]
+                        continue
+                    rows = v[start:stop, :, j]
+                    rms = float(np.sqrt(np.mean(rows[np.isfinite(rows)] ** 2))) if np.isfinite(
+                        rows).any() else 0.0  # fmt: skip
+                    w[k][start:stop] = rms
+            out.append(w)
+        self.widths = out
+
+    def widths_by_scenario(self) -> dict:
+        """``scenario -> site -> unit width`` (what `set_widths_from` chose)."""
+        out = {}
+        for group, w in zip(self.vset.groups, self.widths or ()):
+            for name, (start, _) in zip(group.scenarios, group.slices):
+                out[name] = {k: float(w[k][start]) for k in SITES}
+        return out
 
     # -- compiled kernels, chunked ------------------------------------------------------
 
@@ -175,19 +212,24 @@ class Evaluator:
 
     # -- public ---------------------------------------------------------------------------
 
-    def population_values(self, thetas, eps=0.0) -> list:
-        """Raw values ``(P, B, A, T)`` per group for gain vectors ``thetas`` ``(P, d)``."""
+    def population_values(self, thetas, factor=0.0) -> list:
+        """Raw values ``(P, B, A, T)`` per group for gain vectors ``thetas`` ``(P, d)``
+        (the site RMS values of the same runs go to ``last_sites``)."""
         thetas = jnp.asarray(thetas, self.dtype)
-        out = []
+        out, sites = [], []
+        T = len(self.metrics)
         for gi, group in enumerate(self.vset.groups):
-            params = self.smoothed(group, eps)
+            params = self.smoothed(gi, factor)
             args = lambda c, p=params: (thetas, self._rows(p, np.arange(c)))  # noqa: E731
             compiled, chunk = self._kernel("population", gi, args, group.size, thetas.shape)
             parts = []
             for rows, take in self._chunks(gi, chunk):
                 parts.append(compiled(thetas, self._rows(params, rows))[:, :take])
-            out.append(jnp.concatenate(parts, axis=1))
+            values = jnp.concatenate(parts, axis=1)
+            out.append(values[..., :T])
+            sites.append(values[..., T:])
             self.variant_steps += thetas.shape[0] * group.size * group.steps_per_variant
+        self.last_sites = sites
         return out
 
     def set_scales_from(self, values: list):
@@ -215,8 +257,8 @@ class Evaluator:
             )
         return np.asarray(total)
 
-    def value_and_grad(self, theta, eps):
-        """Smoothed objective and its gradient in theta at schedule width ``eps``.
+    def value_and_grad(self, theta, factor):
+        """Smoothed objective and its gradient in theta at homotopy ``factor``.
 
         Forward mode with ``gradient.robust``: each variant's share of the gradient is
         clipped to ``clip_factor`` times the median share (of the variants that count),
@@ -228,11 +270,11 @@ class Evaluator:
         self.dropped = 0
         robust = self.job.gradient.robust and self.job.gradient.mode == "forward"
         for gi, group in enumerate(self.vset.groups):
-            params = self.smoothed(group, eps)
+            params = self.smoothed(gi, factor)
             if self.job.gradient.mode == "forward":
                 values, jac = self._forward(gi, theta, params)
             else:
-                values = self.population_values(theta[None], eps)[gi][0]
+                values = self.population_values(theta[None], factor)[gi][0]
             obj, cot = objective_and_cotangent(
                 values, self.scales[gi], self.weights, group.slices, group.weights,
                 self.job.objective,

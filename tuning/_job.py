@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 
 import jaxlos
-from jaxlos import METRICS, STRUCTURAL_KEYS, ConfigError, parse_draw, read_toml, split_key
+from jaxlos import METRICS, SITES, STRUCTURAL_KEYS, ConfigError, parse_draw, read_toml, split_key
 from jaxlos import ConfigReader as _Reader
 from jaxlos.controllers import CONTROLLERS, stw
 
@@ -24,7 +24,7 @@ DEFAULT_JOB = CONFIGS / "tune_default.toml"
 AGGREGATES = ("mean", "cvar", "smooth_max")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
-EPS_SCHEDULES = ("geometric", "linear", "constant")
+MAX_FACTOR = 10.0  # largest homotopy factor: widths of ten times a site's steady RMS
 # Metrics an objective may weigh: everything but the divergence flag. Settling and
 # observer-convergence times are piecewise constant in the gains (zero gradient); they
 # still count for CMA-ES and in the report.
@@ -66,18 +66,22 @@ class Objective:
 
 @dataclass(frozen=True)
 class Smoothing:
-    eps_start: float
-    eps_end: float
-    schedule: str
+    """Per-site smoothing widths of the gradient's model: ``widths`` (site -> width) when
+    the job gives them, else (``None``) each site's steady RMS on the exact model at the
+    starting gains, per scenario; either times the homotopy factor of the step."""
 
-    def eps(self, step: int, steps: int) -> float:
-        """Smoothing width at optimizer step ``step`` of ``steps``."""
-        frac = step / max(steps - 1, 1)
-        if self.schedule == "constant":
-            return self.eps_start
-        if self.schedule == "linear":
-            return self.eps_start + frac * (self.eps_end - self.eps_start)
-        return self.eps_start * (self.eps_end / self.eps_start) ** frac
+    factors: tuple  # homotopy knots, spread evenly over the steps (geometric in between)
+    widths: dict | None = None
+
+    def factor(self, step: int, steps: int) -> float:
+        """Homotopy factor at optimizer step ``step`` of ``steps``."""
+        f = self.factors
+        if len(f) == 1:
+            return f[0]
+        pos = step / max(steps - 1, 1) * (len(f) - 1)
+        i = min(int(pos), len(f) - 2)
+        frac = min(pos - i, 1.0)
+        return f[i] * (f[i + 1] / f[i]) ** frac
 
 
 @dataclass(frozen=True)
@@ -108,7 +112,7 @@ class CMAES:
     population: int
     generations: int
     sigma_init: float
-    eps: float  # smoothing width of the model CMA-ES sees (0: the exact model)
+    factor: float  # homotopy factor of the model CMA-ES sees (0: the exact model)
     checkpoint_every: int
 
 
@@ -132,7 +136,6 @@ class Scenario:
     overrides: dict
     train: dict  # key -> jaxlos.Draw
     heldout: dict  # key -> jaxlos.Draw
-    eps_scale: float  # this scenario's smoothing width = eps_scale * the schedule's
     window: int  # rate-loop samples a tangent is followed here (gradient.window by default)
 
 
@@ -297,15 +300,36 @@ def _objective(root: _Reader, controller) -> Objective:
 
 def _smoothing(root: _Reader) -> Smoothing:
     s = root.sub("smoothing")
-    out = []
-    for key, default in (("eps_start", 1e-3), ("eps_end", 3e-4)):
-        value = s.raw(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise s.error(key, "a smoothing width > 0 (eps = 0 is the exact model)", value)
-        out.append(float(value))
-    schedule = s.string("schedule", "geometric", EPS_SCHEDULES)
+    for old in ("eps_start", "eps_end", "schedule"):
+        if s.has(old):
+            raise s.error(
+                old, "no single eps any more: a homotopy 'factor' (a number or a list, each "
+                f"in (0, {MAX_FACTOR:g}]) times per-site widths ('widths' = \"rms\" or a table "
+                "of " + ", ".join(SITES) + ")", s.table[old],
+            )  # fmt: skip
+    value = s.raw("factor", 1.0)
+    items = value if isinstance(value, list) else [value]
+    expected = f"a homotopy factor in (0, {MAX_FACTOR:g}] or a non-empty list of them"
+    if not items:
+        raise s.error("factor", expected, value)
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= MAX_FACTOR:
+            raise s.error("factor", expected, value)
+    widths = s.raw("widths", "rms")
+    if widths == "rms":
+        widths = None
+    elif isinstance(widths, dict):
+        w = s.sub("widths")
+        for key in w.table:
+            if key not in SITES:
+                raise w.error(key, "a smoothing site: " + ", ".join(SITES), key)
+        widths = {k: float(w.number(k, 0.0, nonnegative=True)) for k in SITES}
+        w.done()
+    else:
+        raise s.error("widths", '"rms" or a table of per-site widths (' + ", ".join(SITES) + ")",
+                      widths)  # fmt: skip
     s.done()
-    return Smoothing(out[0], out[1], schedule)
+    return Smoothing(tuple(float(v) for v in items), widths)
 
 
 def _optimizer(root: _Reader) -> Optimizer:
@@ -346,9 +370,11 @@ def _cmaes(root: _Reader) -> CMAES:
         population=int(c.number("population", 12, positive=True, integer=True)),
         generations=int(c.number("generations", 60, positive=True, integer=True)),
         sigma_init=float(c.number("sigma_init", 0.5, positive=True)),
-        eps=float(c.number("eps", 0.0, nonnegative=True)),
+        factor=float(c.number("factor", 0.0, nonnegative=True)),
         checkpoint_every=int(c.number("checkpoint_every", 5, positive=True, integer=True)),
     )
+    if out.factor > MAX_FACTOR:
+        raise c.error("factor", f"a homotopy factor in [0, {MAX_FACTOR:g}]", out.factor)
     if out.population < 4:
         raise c.error("population", "a population of at least 4", out.population)
     c.done()
@@ -409,13 +435,15 @@ def _scenarios(root: _Reader, source: Path, widen: float, window: int) -> tuple:
         if not isinstance(overrides, dict):
             raise r.error("overrides", "a table of dotted keys", overrides)
         weight = float(r.number("weight", 1.0, positive=True))
-        eps_scale = float(r.number("eps_scale", 1.0, positive=True))
+        if r.has("eps_scale"):
+            raise r.error("eps_scale", "no eps_scale any more: widths are per site and per "
+                          "scenario ([smoothing] widths)", r.table["eps_scale"])  # fmt: skip
         win = int(r.number("window", window, nonnegative=True, integer=True))
         train = _draws(r.sub("train"))
         held = _draws(r.sub("heldout"))
         r.done()
         heldout = {k: d.widened(widen) for k, d in train.items()} | held
-        out.append(Scenario(name, path, weight, overrides, train, heldout, eps_scale, win))
+        out.append(Scenario(name, path, weight, overrides, train, heldout, win))
     return tuple(out)
 
 

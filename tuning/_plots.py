@@ -28,7 +28,7 @@ def _column(history, key):
 
 def convergence(result, path):
     """Loss per step (smoothed surrogate for gradients, best candidate for CMA-ES) and the
-    exact-model training objective, with eps / sigma and the gradient norm."""
+    exact-model training objective, with the smoothing factor / sigma and the gradient norm."""
     h = result.history
     step = _column(h, "step")
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
@@ -41,7 +41,7 @@ def convergence(result, path):
     ok = np.isfinite(exact)
     start = result.screen["best"] if result.screen else result.exact_initial
     top.plot(np.r_[0, step[ok]], np.r_[start, exact[ok]], "o-", color="tab:red", ms=3, lw=1,
-             label="exact model (eps = 0)")  # fmt: skip
+             label="exact model")  # fmt: skip
     top.plot([0], [result.exact_initial], "D", color="tab:gray", ms=5, label="initial gains")
     if result.screen:
         label = f"start: best of {result.screen['candidates']} screened (exact)"
@@ -66,8 +66,8 @@ def convergence(result, path):
         bottom.semilogy(step, _column(h, "grad_norm"), color="tab:purple", lw=1,
                         label="gradient norm")  # fmt: skip
         twin = bottom.twinx()
-        twin.semilogy(step, _column(h, "eps"), color="tab:green", lw=1, label="eps (right)")
-        twin.set_ylabel("smoothing eps", color="tab:green")
+        twin.semilogy(step, _column(h, "factor"), color="tab:green", lw=1, label="factor (right)")
+        twin.set_ylabel("smoothing factor", color="tab:green")
         lines = bottom.get_lines() + twin.get_lines()
         bottom.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8)
     else:

@@ -17,24 +17,24 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from jaxlos import METRICS, read_toml, simulate_batch
+from jaxlos import METRICS, SITE_METRICS, SITES, read_toml, simulate_batch
 from jaxlos._io import atomic_write, write_json
 from jaxlos.controllers import CONTROLLERS
 
 from . import _plots, _scenarios
 from ._aggregate import aggregate, cvar
-from ._grad import smooth
+from ._grad import exact
 
 INITIAL, TUNED = "initial", "tuned"
 
 
 def exact_params(params, tuned=None, theta=None):
-    """A batch with the exact model (eps = 0 everywhere) and, if given, the tuned gains."""
+    """A batch with the exact model (every width 0) and, if given, the tuned gains."""
 
     def one(p):
         if tuned is not None:
             p = tuned.apply(p, jnp.asarray(theta, jnp.result_type(p.sim.dt)))
-        return smooth(p, 0.0)
+        return exact(p)
 
     return jax.vmap(one)(params)
 
@@ -97,6 +97,8 @@ def summarize(job, problem, runs) -> dict:
                 stats = {}
                 for axis in metrics:
                     for metric, values in metrics[axis].items():
+                        if metric in SITE_METRICS:
+                            continue
                         v = np.asarray(values[a:b], dtype=float)
                         key = metric if len(metrics) == 1 else f"{axis}.{metric}"
                         stats[key] = _stats(v, level)
@@ -212,6 +214,11 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
         "kernel_memory_bytes": result.memory,
         "skipped_steps": result.skipped,
         "screen": result.screen,
+        "smoothing": {
+            "factors": list(job.smoothing.factors),
+            "source": "rms" if job.smoothing.widths is None else "job",
+            "widths": result.widths,
+        },
         "train_objective_exact": {INITIAL: result.exact_initial, TUNED: result.exact_final},
     }
     report = {
@@ -292,11 +299,26 @@ def _markdown(job, report) -> str:
         f"- variant-steps simulated (current-loop periods x variants): {c['variant_steps']:.3e}",
         f"- wall-clock {c['wall_clock_s']:.1f} s, compile {c['compile_s']:.1f} s apart",
         f"- skipped steps (non-finite loss or gradient): {c['skipped_steps'] or 'none'}",
-        "",
+        "", *_widths_md(c.get("smoothing")),
         "Plots: `convergence.png`, `rate_response_<scenario>.png`. Tuned configs for "
         "`jaxlos simulate`: `tuned_<scenario>.toml`.", "",
     ]  # fmt: skip
     return "\n".join(lines)
+
+
+def _widths_md(sm) -> list:
+    """The smoothing widths the gradient's model used, per scenario (at factor 1)."""
+    if not sm or not sm.get("widths"):
+        return []
+    how = ("each site's steady RMS on the exact model at the starting gains"
+           if sm["source"] == "rms" else "the job's [smoothing] widths")  # fmt: skip
+    factors = ", ".join(f"{f:g}" for f in sm["factors"])
+    lines = ["## Smoothing widths", "",
+             f"Per scenario, {how}; times the homotopy factor ({factors}).", "",
+             "| scenario | " + " | ".join(SITES) + " |", "|---|" + "---|" * len(SITES)]  # fmt: skip
+    for name, w in sm["widths"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{w[k]:.3g}" for k in SITES) + " |")
+    return lines + [""]
 
 
 def _triple(s) -> str:

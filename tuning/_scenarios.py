@@ -24,7 +24,6 @@ class ScenarioGroup(Group):
     by (a group's scenarios share the window: it is compiled in)."""
 
     weights: tuple = ()  # scenario weights of the objective
-    eps_scale: np.ndarray | None = None  # (B,) each row's smoothing width per unit of eps
     window: int = 0  # truncated-sensitivity window of the group's scenarios
 
     @property
@@ -114,11 +113,9 @@ def build(job, which: str, draws: dict, controller: str | None = None, dtype=Non
     for g in group_by_structure(batches, extra=lambda name: scenarios[name].window):
         members = [scenarios[name] for name in g.members]
         params = cast(jax.tree_util.tree_map(jnp.asarray, g.params), dtype)
-        sizes = [b - a for a, b in g.slices]
         groups.append(ScenarioGroup(
             params=params, members=g.members, slices=g.slices, steps=g.steps,
             weights=tuple(s.weight for s in members),
-            eps_scale=np.repeat([s.eps_scale for s in members], sizes),
             window=members[0].window,
         ))  # fmt: skip
     return VariantSet(which, controller, tuple(groups), draws)

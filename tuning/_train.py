@@ -1,8 +1,9 @@
 """Gradient tuning: optax (clipped Adam with a learning-rate schedule) on the smoothed
-objective, eps shrinking over the run, gains kept in bounds by projection.
+objective, per-site widths scaled by a homotopy factor over the run, gains kept in bounds
+by projection.
 
 The smoothed model is only a surrogate: every ``eval_every`` steps the gains are scored on
-the exact model (eps = 0) over the training set, and the result is the best-scoring
+the exact model (every width 0) over the training set, and the result is the best-scoring
 iterate (``select = "best_exact"``). A step whose loss or gradient is not finite is
 skipped (no update) and reported, never returned.
 """
@@ -36,6 +37,7 @@ class Result:
     memory: dict = field(default_factory=dict)
     screen: dict | None = None  # the exact-model screen that chose the starting point
     restarts: list = field(default_factory=list)  # steps sent back to the best point
+    widths: dict = field(default_factory=dict)  # scenario -> site -> width at factor 1
 
 
 def make_optimizer(job) -> optax.GradientTransformation:
@@ -57,7 +59,7 @@ def finish(method, ev, clock, state, best_theta, theta0, exact0, compile_before,
         history=state["history"], skipped=state["skipped"], exact_initial=exact0,
         exact_final=float(state["best"]), selected_step=int(state["best_step"]),
         elapsed_s=clock.tick(), compile_s=compile_before + ev.compile_s,
-        variant_steps=ev.variant_steps,
+        variant_steps=ev.variant_steps, widths=ev.widths_by_scenario(),
         memory={f"{k[0]}[{k[1]}]": v for k, v in ev.memory.items()}, **extra,
     )  # fmt: skip
 
@@ -77,14 +79,16 @@ class Clock:
 
 
 def initial_scores(ev, theta0):
-    """Exact-model values at the initial gains: they fix the objective's scales."""
-    values = ev.population_values(theta0[None], eps=0.0)
+    """Exact-model values at the initial gains: they fix the objective's scales and the
+    smoothing widths (each site's steady RMS, per scenario)."""
+    values = ev.population_values(theta0[None], 0.0)
     ev.set_scales_from([v[0] for v in values])
+    ev.set_widths_from([v[0] for v in ev.last_sites])
     return float(ev.objective_of(values)[0])
 
 
 def exact_objective(ev, theta) -> float:
-    return float(ev.objective_of(ev.population_values(np.asarray(theta)[None], eps=0.0))[0])
+    return float(ev.objective_of(ev.population_values(np.asarray(theta)[None], 0.0))[0])
 
 
 def screen(ev, job, tuned):
@@ -97,7 +101,7 @@ def screen(ev, job, tuned):
     lower, upper = tuned.bounds()
     rng = np.random.default_rng([job.train.seed, 0x5C2EE1])
     thetas = np.vstack([tuned.init_theta(), rng.uniform(lower, upper, (n - 1, tuned.size))])
-    scores = ev.objective_of(ev.population_values(thetas, eps=0.0))
+    scores = ev.objective_of(ev.population_values(thetas, 0.0))
     scores = np.where(np.isfinite(scores), scores, np.inf)
     i = int(np.argmin(scores))
     summary = dict(candidates=n, best=float(scores[i]), initial=float(scores[0]),
@@ -151,13 +155,13 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
         )  # fmt: skip
 
     for k in range(state["step"], steps):
-        eps = job.smoothing.eps(k, steps)
+        factor = job.smoothing.factor(k, steps)
         last_restart = state["restarts"][-1] if state["restarts"] else 0
         seeds = None
         if job.train.resample_seeds:
             key, sub = jax.random.split(key)
             seeds = _new_seeds(sub, problem.train)
-        loss, grad = _value_and_grad(ev, problem.train, theta, eps, seeds)
+        loss, grad = _value_and_grad(ev, problem.train, theta, factor, seeds)
         grad_norm = float(np.linalg.norm(grad))
         finite = np.isfinite(loss) and np.all(np.isfinite(grad))
         if finite:
@@ -165,7 +169,7 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
             theta = tuned.project(optax.apply_updates(theta, updates))
         else:
             state["skipped"].append(k + 1)
-        row = dict(step=k + 1, loss=loss, grad_norm=grad_norm, eps=eps,
+        row = dict(step=k + 1, loss=loss, grad_norm=grad_norm, factor=factor,
                    lr=float(lr_schedule(k - last_restart)), skipped=int(not finite),
                    dropped=getattr(ev, "dropped", 0), exact="")  # fmt: skip
         if (k + 1) % job.optimizer.eval_every == 0 or k + 1 == steps:
@@ -190,7 +194,7 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
         if (k + 1) % job.optimizer.checkpoint_every == 0 or k + 1 == steps:
             checkpoint()
         bar.update(1)
-        bar.set_postfix(loss=f"{loss:.4g}", grad=f"{grad_norm:.3g}", eps=f"{eps:.2g}",
+        bar.set_postfix(loss=f"{loss:.4g}", grad=f"{grad_norm:.3g}", factor=f"{factor:.2g}",
                         exact=f"{state['best']:.4g}", skipped=len(state["skipped"]))  # fmt: skip
         if on_step is not None:
             on_step(k + 1)
@@ -199,14 +203,14 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
                   screen=state["screen"], restarts=state["restarts"])  # fmt: skip
 
 
-def _value_and_grad(ev, vset, theta, eps, seeds):
+def _value_and_grad(ev, vset, theta, factor, seeds):
     if seeds is None:
-        return ev.value_and_grad(theta, eps)
+        return ev.value_and_grad(theta, factor)
     original = ev.vset
     try:
         groups = tuple(_scenarios.with_seeds(g, s) for g, s in zip(vset.groups, seeds))
         ev.vset = _replace_groups(vset, groups)
-        return ev.value_and_grad(theta, eps)
+        return ev.value_and_grad(theta, factor)
     finally:
         ev.vset = original
 

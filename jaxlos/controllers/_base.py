@@ -32,7 +32,7 @@ class RateMeasurement:
     a: jax.Array
     period: jax.Array  # rate-loop sample period, s
     iq_max: jax.Array
-    eps: jax.Array  # smoothing width of sign / signed powers (0 = exact)
+    smoothing: Any  # `Smoothing`: per-site widths of sign / signed powers (0 = exact)
     applied_cmd: Any = None
     anti_windup: bool = field(default=False, metadata=dict(static=True))
 
@@ -53,7 +53,11 @@ class Controller:
     ``d_hat`` property (the disturbance estimate), which the metrics and figures report.
     ``label`` names it in figures and tables (default: its registry name); ``color`` is a
     matplotlib colour (default: one from `FALLBACK_COLORS`). Gains in ``may_be_zero`` may
-    be 0 in a config; the others must be positive.
+    be 0 in a config; the others must be positive. ``sites(gains, state, meas)``, if
+    given, returns the argument of each of its sign / signed-power sites by site name
+    (``"sliding"``, ``"ftdo_0"``, ...; see `jaxlos.SITES`) at this sample, before the
+    step: the metrics report each one's steady RMS (``site_rms_<site>``), from which the
+    tuner sizes the smoothing widths.
     """
 
     gains: type
@@ -64,6 +68,7 @@ class Controller:
     label: str | None = None
     color: str | None = None
     may_be_zero: tuple[str, ...] = ()
+    sites: Callable | None = None
 
     def __post_init__(self):
         names = [f.name for f in fields(self.gains)] if is_dataclass(self.gains) else None

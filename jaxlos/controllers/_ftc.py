@@ -27,11 +27,17 @@ def init(gains: FTCGains, dtype) -> FTCState:
 
 
 def step(gains: FTCGains, state: FTCState, meas):
-    s = meas.error
+    s, w = meas.error, meas.smoothing.sliding
     raw = (
-        meas.rate_ref_dot + meas.a * meas.rate + gains.k1 * spow(s, 0.5, meas.eps) + gains.k2 * s
+        meas.rate_ref_dot + meas.a * meas.rate + gains.k1 * spow(s, 0.5, w) + gains.k2 * s
     ) / meas.b
     return saturate(raw, meas.iq_max), state
 
 
-FTC = Controller(FTCGains, dict(k1=120.0, k2=10.0), init, step, label="FTC", color="tab:green")
+def sites(gains: FTCGains, state: FTCState, meas) -> dict:
+    return {"sliding": meas.error}
+
+
+FTC = Controller(
+    FTCGains, dict(k1=120.0, k2=10.0), init, step, label="FTC", color="tab:green", sites=sites
+)

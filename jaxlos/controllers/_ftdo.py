@@ -34,7 +34,28 @@ def init(dtype) -> FTDOState:
     return FTDOState(z, z, z, z)
 
 
-def update(state: FTDOState, L, lambdas, rate, drift, period, eps=0.0) -> FTDOState:
+def _levels(state: FTDOState, L, lambdas, rate, widths):
+    """``(z0, (v0, v1, v2), (a0, a1, a2))``: the corrections of eq. (10) and the
+    arguments of its three signed powers, level ``i`` smoothed with ``widths[i]``."""
+    lam0, lam1, lam2 = lambdas
+    w0, w1, w2 = widths
+    z0 = jnp.where(state.primed > 0, state.z0, rate)
+    a0 = z0 - rate
+    v0 = -lam0 * cbrt(L) * spow(a0, 2.0 / 3.0, w0) + state.z1
+    a1 = state.z1 - v0
+    v1 = -lam1 * jnp.sqrt(L) * spow(a1, 0.5, w1) + state.z2
+    a2 = state.z2 - v1
+    v2 = -lam2 * L * sign(a2, w2)
+    return z0, (v0, v1, v2), (a0, a1, a2)
+
+
+def arguments(state: FTDOState, L, lambdas, rate, widths=(0.0, 0.0, 0.0)) -> dict:
+    """The arguments of the three levels' signed powers (sites ``ftdo_0..2``)."""
+    a = _levels(state, L, lambdas, rate, widths)[2]
+    return {f"ftdo_{i}": a[i] for i in range(3)}
+
+
+def update(state: FTDOState, L, lambdas, rate, drift, period, widths=(0.0, 0.0, 0.0)):
     """One Euler step of eq. (10).
 
     Args:
@@ -43,12 +64,9 @@ def update(state: FTDOState, L, lambdas, rate, drift, period, eps=0.0) -> FTDOSt
         rate: measured rate.
         drift: the known part of the rate derivative, ``g(w) + b u`` with ``u`` applied.
         period: step, s.
+        widths: smoothing width of each level's signed power (0: exact).
     """
-    lam0, lam1, lam2 = lambdas
-    z0 = jnp.where(state.primed > 0, state.z0, rate)
-    v0 = -lam0 * cbrt(L) * spow(z0 - rate, 2.0 / 3.0, eps) + state.z1
-    v1 = -lam1 * jnp.sqrt(L) * spow(state.z1 - v0, 0.5, eps) + state.z2
-    v2 = -lam2 * L * sign(state.z2 - v1, eps)
+    z0, (v0, v1, v2), _ = _levels(state, L, lambdas, rate, widths)
     return FTDOState(
         z0 + period * (v0 + drift),
         state.z1 + period * v1,

@@ -41,7 +41,7 @@ def init(gains: SOSMCGains, dtype) -> SOSMCState:
 
 def step(gains: SOSMCGains, state: SOSMCState, meas):
     s = meas.error
-    sgn, root = sign_and_root(s, meas.eps)
+    sgn, root = sign_and_root(s, meas.smoothing.sliding)
     base = meas.rate_ref_dot + meas.a * meas.rate + gains.k1 * root - state.d_hat
     raw = (base + gains.k2 * state.sign_integral) / meas.b
     sign_integral = integrate_conditionally(meas, state.sign_integral, sgn, raw)
@@ -54,9 +54,20 @@ def step(gains: SOSMCGains, state: SOSMCState, meas):
         meas.rate,
         -meas.a * meas.rate + meas.b * applied,
         meas.period,
-        meas.eps,
+        _ftdo_widths(meas),
     )
     return cmd, SOSMCState(sign_integral, observer)
+
+
+def _ftdo_widths(meas):
+    w = meas.smoothing
+    return (w.ftdo_0, w.ftdo_1, w.ftdo_2)
+
+
+def sites(gains: SOSMCGains, state: SOSMCState, meas) -> dict:
+    lambdas = (gains.lambda0, gains.lambda1, gains.lambda2)
+    observer = _ftdo.arguments(state.observer, gains.L, lambdas, meas.rate, _ftdo_widths(meas))
+    return {"sliding": meas.error, **observer}
 
 
 SOSMC_FTDO = Controller(
@@ -67,4 +78,5 @@ SOSMC_FTDO = Controller(
     has_observer=True,
     label="SOSMC+FTDO",
     color="tab:red",
+    sites=sites,
 )
