@@ -12,7 +12,7 @@
 
     python benchmarks/bench_sweep.py [overhead|memory|all] [--horizon 2.0] [--budget 0.25]
 
-It runs with the XLA settings of the ``jaxlos`` command (`jaxlos.cli.fast_xla_flags`).
+It runs with the XLA settings of the ``jaxlos`` command (`jaxlos.use_fast_cpu`).
 The machine's cores may be shared with other work: timings are noisy; run it on an idle
 machine for numbers to quote.
 """
@@ -175,9 +175,9 @@ def memory(n_side, budget, horizon):
 
 def main():
     sys.path.insert(0, str(ROOT))
-    from jaxlos.cli import fast_xla_flags
+    from jaxlos import use_fast_cpu
 
-    os.environ["XLA_FLAGS"] = fast_xla_flags(os.environ)  # before jax starts; children too
+    use_fast_cpu()  # before jax starts; children inherit XLA_FLAGS too
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("what", nargs="?", default="all",
                     choices=["overhead", "memory", "all", "memory-child"])  # fmt: skip

@@ -12,7 +12,6 @@ ratios. Runs with the ``jaxlos`` command's XLA settings.
 
 import argparse
 import importlib
-import os
 import shutil
 import sys
 import tempfile
@@ -35,9 +34,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     sys.path.insert(0, str(ROOT))
-    from jaxlos.cli import fast_xla_flags
+    from jaxlos import use_fast_cpu
 
-    os.environ["XLA_FLAGS"] = fast_xla_flags(os.environ)
+    use_fast_cpu()
     tmp = Path(tempfile.mkdtemp())
     for name, src in (("build_old", args.old), ("build_new", args.new)):
         shutil.copytree(src, tmp / name)  # relative imports only: any name works

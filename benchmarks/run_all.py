@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BATCHES = (1, 64, 1024, 4096, 16384)
 SCENARIOS = ("case2", "case1", "two_axis")
 # Two settings of XLA, measured side by side: the one the ``jaxlos`` command starts with
-# (`jaxlos.cli.fast_xla_flags`: each while loop one kernel, one CPU device per core with
+# (`jaxlos.use_fast_cpu`: each while loop one kernel, one CPU device per core with
 # the batch split over them) and XLA's defaults, which code importing jaxlos gets unless
 # it sets XLA_FLAGS itself.
 SETTINGS = ("jaxlos", "default")
@@ -51,7 +51,7 @@ def xla_flags(setting: str) -> str:
     """XLA_FLAGS added for a setting ("" for XLA's defaults)."""
     if setting == "default":
         return ""
-    from jaxlos.cli import fast_xla_flags
+    from jaxlos._fast_cpu import fast_xla_flags
 
     flags = fast_xla_flags({})
     if setting == MOF:

@@ -14,6 +14,8 @@ from ._config import set_key as set_key
 from ._config import split_key as split_key
 from ._devices import map_variants as map_variants
 from ._devices import spread as spread
+from ._fast_cpu import SlowSettingsWarning as SlowSettingsWarning
+from ._fast_cpu import use_fast_cpu as use_fast_cpu
 from ._gimbal import gimbal_rates as gimbal_rates
 from ._gimbal import joint_accelerations as joint_accelerations
 from ._gimbal import kinetic_energy as kinetic_energy

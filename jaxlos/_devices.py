@@ -5,8 +5,8 @@ communication: inside a jitted function `spread` asks XLA's partitioner to lay t
 leading axis of every leaf out over a one-axis mesh of ``jax.devices()``, and each device
 runs its share. On a CPU this only matters when the process was started with one jax
 device per core (``XLA_FLAGS=--xla_force_host_platform_device_count=N``, which the
-``jaxlos`` command sets; see benchmarks/README.md for why that is faster than one
-device using every core).
+``jaxlos`` command and `jaxlos.use_fast_cpu` set; see benchmarks/README.md for why that
+is faster than one device using every core).
 """
 
 import os
@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._fast_cpu import ONE_KERNEL, warn_if_slow
 
 
 def variant_sharding(devices=None) -> NamedSharding:
@@ -50,11 +52,9 @@ MIN_PASSES = 8
 
 def loops_are_one_kernel() -> bool:
     """Whether XLA compiles each simulation loop into one kernel: the CPU backend with the
-    ``xla_cpu_small_while_loop_byte_threshold`` option that the ``jaxlos`` command sets
-    (`jaxlos.cli.fast_xla_flags`). XLA reads ``XLA_FLAGS`` when its backend starts."""
-    return jax.default_backend() == "cpu" and "xla_cpu_small_while_loop_byte_threshold" in (
-        os.environ.get("XLA_FLAGS", "")
-    )
+    ``xla_cpu_small_while_loop_byte_threshold`` option that `jaxlos.use_fast_cpu` sets.
+    XLA reads ``XLA_FLAGS`` when its backend starts."""
+    return jax.default_backend() == "cpu" and ONE_KERNEL in os.environ.get("XLA_FLAGS", "")
 
 
 def multi_output_fusion() -> bool:
@@ -82,10 +82,20 @@ def map_variants(fn, tree, in_axes=0):
 
     ``in_axes`` is 0 or, per leaf of ``tree``, 0 (one value per variant) or None (one
     value for all). A batch that is not a multiple of the chunk is padded with copies of
-    its last variant, whose results are dropped.
+    its last variant, whose results are dropped. Called outside a jitted function it
+    compiles itself, once per ``fn`` (pass the same function object again to reuse it).
+    On a CPU under XLA's defaults the first call warns (`jaxlos.SlowSettingsWarning`,
+    once per process).
     """
+    warn_if_slow()
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    axes = [0] * len(leaves) if in_axes == 0 else treedef.flatten_up_to(in_axes)
+    axes = (0,) * len(leaves) if in_axes == 0 else tuple(treedef.flatten_up_to(in_axes))
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):  # already inside a trace
+        return _map_variants(fn, treedef, axes, leaves)
+    return _map_variants_jit(fn, treedef, axes, leaves)
+
+
+def _map_variants(fn, treedef, axes, leaves):
     mapped = [i for i, a in enumerate(axes) if a is not None]
     size = leaves[mapped[0]].shape[0]
 
@@ -116,3 +126,6 @@ def map_variants(fn, tree, in_axes=0):
     return jax.tree_util.tree_map(
         lambda y: jnp.moveaxis(y, 0, 1).reshape((n * chunk,) + y.shape[2:])[:size], out
     )
+
+
+_map_variants_jit = jax.jit(_map_variants, static_argnums=(0, 1, 2))

@@ -43,19 +43,6 @@ def test_simulate_writes_the_contract(sim_all):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
 
 
-def test_fast_xla_flags_keep_the_users_own():
-    cores = len(os.sched_getaffinity(0))
-    flags = cli.fast_xla_flags({})
-    assert f"--xla_force_host_platform_device_count={cores}" in flags
-    assert "xla_cpu_small_while_loop_byte_threshold=1000000000" in flags
-    assert "--xla_cpu_prefer_vector_width=512" in flags
-    mine = "--xla_force_host_platform_device_count=1 --xla_cpu_prefer_vector_width=256"
-    flags = cli.fast_xla_flags({"XLA_FLAGS": mine})
-    assert flags.startswith(mine) and flags.count("device_count") == 1
-    assert flags.count("vector_width") == 1
-    assert "small_while_loop" in flags
-
-
 CONSOLE = """
 import sys, jax
 from jaxlos import cli
