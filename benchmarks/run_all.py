@@ -1,6 +1,7 @@
 """Run the jaxlos benchmark suite: one table on stdout, everything in JSON.
 
     python benchmarks/run_all.py [--quick] [--out runs/bench] [--overwrite] [--full]
+        [--only TEXT]
 
 - variant-steps/s of `jaxlos.simulate_batch` at batch 1, 64, 1024, 4096, 16384, float64
   and float32, for Case 2 (pitch loop, prescribed yaw), Case 1 (cross-coupling, mass
@@ -9,12 +10,17 @@
   variant), with the check that the numpy loop gives jaxlos' numbers;
 - the cost of a gradient over the six SOSMC+FTDO gains: forward mode and checkpointed
   reverse mode as ratios to the forward simulation, peak memory for 0.5 s and 2 s;
-- compile times of each function.
+- compile times of each function;
+- in a user's own process (`benchmarks/user_process.py`): `simulate_batch` and a user's
+  scan of the imported step (``jax.jit(jax.vmap(...))`` and ``jaxlos.map_variants``),
+  timed alternately, under XLA's defaults, after `jaxlos.use_fast_cpu()`, and with the
+  command's flags set before the process starts.
 
 Each measurement runs in its own process (float32 without x64, memory from a fresh
 process). ``--quick`` measures a subset with fewer repeats and shorter calls (about three
 minutes; indicative only);
-``--full`` also runs the 4096-variant 2 s gradients for their peak memory (long).
+``--full`` also runs the 4096-variant 2 s gradients for their peak memory (long);
+``--only TEXT`` runs only the tasks whose label holds TEXT (e.g. ``--only "own process"``).
 Timings are wall-clock medians: on a machine shared with other work they are noisy,
 so quote numbers from a quiet machine.
 """
@@ -40,6 +46,10 @@ SETTINGS = ("jaxlos", "default")
 # only: forward mode is much faster with it, reverse mode much slower, and the command
 # leaves it off (benchmarks/README.md, "XLA settings").
 MOF = "jaxlos+multi-output-fusion"
+# A user's own process: it starts with no XLA_FLAGS, and "use_fast_cpu()" calls that
+# first; "jaxlos" is the command's process (the flags set before it starts).
+USER_SETTINGS = ("default", "use_fast_cpu()", "jaxlos")
+CLEAN_START = ("default", "use_fast_cpu()")
 REPEAT = "case2 (again, last)"  # the Case 2 float64 run repeated at the end of the suite
 TARGETS = dict(
     case2_f64_4096=4.5e7, case2_f32_4096=9e7, others_within=2.0, over_numpy=20.0,
@@ -108,12 +118,18 @@ def plan(quick: bool, full: bool):
               reps=reps, xla_flags=xla_flags("jaxlos"), setting="jaxlos", label=REPEAT)  # fmt: skip
     tasks.append(("throughput case2 float64 again (jaxlos XLA settings)", "jaxlos_throughput",
                   kw, 900))  # fmt: skip
+    for setting in USER_SETTINGS:
+        kw = dict(batch=4096, target=target, reps=reps, fast=setting == "use_fast_cpu()",
+                  xla_flags=xla_flags(setting) if setting == "jaxlos" else "",
+                  setting=setting)  # fmt: skip
+        tasks.append((f"user's own process, case2 float64 ({setting})",
+                      "user_process_throughput", kw, 900))  # fmt: skip
     return tasks
 
 
 def worker(name: str, kwargs: dict):
     """Run one task in this process and print its JSON result."""
-    from benchmarks import gradient, throughput
+    from benchmarks import gradient, throughput, user_process
 
     fn = {
         "jaxlos_throughput": throughput.jaxlos_throughput,
@@ -121,6 +137,7 @@ def worker(name: str, kwargs: dict):
         "baselines": throughput.baselines,
         "gradient_cost": gradient.gradient_cost,
         "gradient_memory": gradient.gradient_memory,
+        "user_process_throughput": user_process.user_process_throughput,
     }[name]
     setting = kwargs.pop("setting", None)
     label = kwargs.pop("label", None)
@@ -139,7 +156,7 @@ def run_task(name, kwargs, timeout):
     env = dict(os.environ)
     if kwargs.get("xla_flags"):
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + kwargs["xla_flags"]).strip()
-    if kwargs.get("setting") == "default":
+    if kwargs.get("setting") in CLEAN_START:
         env.pop("XLA_FLAGS", None)
     t0 = time.perf_counter()
     try:
@@ -267,6 +284,9 @@ def tables(results) -> str:
                 f"{rec['xla_temp_bytes'] / 1e9:.3g} | {_g(rec.get('run_s'))} |"
             )
         lines.append("")
+    lines += user_process_table(results.get("user_process", []))
+    if not results["throughput"] and not results.get("gradient"):
+        return "\n".join(lines)  # --only ran none of the targets' measurements
     lines += ["Targets (issue 5):", ""]
     if results.get("quick"):
         lines += [
@@ -277,6 +297,32 @@ def tables(results) -> str:
         ]
     lines += [f"- {t}" for t in targets(results)]
     return "\n".join(lines)
+
+
+def user_process_table(records) -> list:
+    """The lines of the "user's own process" table (none without records)."""
+    if not records:
+        return []
+    lines = [
+        "Case 2 float64, 4096 variants, in a user's own process: each setting one process, "
+        "its three ways timed alternately (paired ratio: median of the per-round time "
+        "ratios to simulate_batch in that process):",
+        "",
+        "| setting | how it is run | devices | variant-steps/s | paired ratio | compile s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for rec in records:
+        lines.append(
+            f"| {rec['setting']} | {rec['scenario'].removeprefix('case2 ')} | {rec['devices']} | "
+            f"{_sci(rec['variant_steps_per_s'])} | {rec['paired_ratio_to_simulate_batch']:.2f} | "
+            f"{rec['compile_s']:.1f} |"
+        )
+    worst = max(rec["max_rel_diff_rms_to_simulate_batch"] for rec in records)
+    return lines + [
+        "",
+        f"(RMS error against simulate_batch's: max relative difference {worst:.1e})",
+        "",
+    ]
 
 
 def targets(results):
@@ -355,6 +401,7 @@ def main(argv=None):
     ap.add_argument("--full", action="store_true", help="also run the 4096 x 2 s gradients")
     ap.add_argument("--out", default="runs/bench", help="output folder (default runs/bench)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    ap.add_argument("--only", metavar="TEXT", help="only the tasks whose label holds TEXT")
     ap.add_argument("--worker", nargs=2, metavar=("TASK", "JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -370,10 +417,12 @@ def main(argv=None):
         command=" ".join(["python", "benchmarks/run_all.py"] + (argv or sys.argv[1:])),
         machine=dict(cpu=cpu_info(), python=platform.python_version()),
         started=time.strftime("%Y-%m-%d %H:%M:%S"), quick=args.quick, throughput=[],
-        gradient=[], memory=[], errors={},
+        gradient=[], memory=[], user_process=[], errors={},
     )  # fmt: skip
     t_start = time.perf_counter()
     for label, name, kwargs, timeout in plan(args.quick, args.full):
+        if args.only and args.only not in label:
+            continue
         print(f"[{time.perf_counter() - t_start:6.0f} s] {label} ...", flush=True)
         res, seconds = run_task(name, kwargs, timeout)
         if isinstance(res, dict) and "error" in res:
@@ -386,6 +435,8 @@ def main(argv=None):
             results["throughput"] += res
         elif name == "baselines":
             results["baselines"] = dict(records=res[0], check=res[1])
+        elif name == "user_process_throughput":
+            results["user_process"] += res
         elif name == "gradient_cost":
             results["gradient"].append(res)
         else:

@@ -35,3 +35,18 @@ def test_case2_is_measured_twice_and_the_ratios_are_strict():
     assert next(line for key, line in both.items() if "two_axis" in key).endswith("-> met")
     heads = [line for key, line in v.items() if "B=4096:" in line and "case2" in key]
     assert len(heads) == 2 and all(line.endswith("NOT met") for line in heads)
+
+
+def test_user_process_rows_are_planned_and_tabled():
+    """The three "user's own process" tasks (defaults, use_fast_cpu(), the command's
+    process) are planned, `--only` can pick them by label, and their records table."""
+    labels = [t[0] for t in run_all.plan(quick=True, full=False) if "own process" in t[0]]
+    assert [label.split("float64 ")[-1] for label in labels] == [
+        "(default)", "(use_fast_cpu())", "(jaxlos)"
+    ]  # fmt: skip
+    rec = dict(setting="use_fast_cpu()", scenario="case2 user scan, map_variants", devices=2,
+               variant_steps_per_s=5e7, paired_ratio_to_simulate_batch=0.97, compile_s=3.0,
+               max_rel_diff_rms_to_simulate_batch=0.0)  # fmt: skip
+    lines = run_all.user_process_table([rec])
+    assert "| use_fast_cpu() | user scan, map_variants | 2 | 5.00e+07 | 0.97 | 3.0 |" in lines
+    assert run_all.user_process_table([]) == []
