@@ -38,6 +38,8 @@ class ConfigError(ValueError):
     def __init__(self, source, key, expected, got=None):
         self.source, self.key, self.expected = str(source), key, expected
         msg = f"{source}: key '{key}': expected {expected}"
+        if isinstance(got, (np.ndarray, np.generic)):
+            got = got.tolist()  # 0.05, not array(0.05)
         if got is not None:
             msg += f", got {got!r}"
         super().__init__(msg)

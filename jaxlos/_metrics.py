@@ -139,6 +139,11 @@ def finalize(acc: Accumulator, sim, has_observer: bool) -> dict:
         m[f"site_rms_{s}"] = _rms(acc.site_e2[s] / steady_n)
     diverged = acc.bad | ~jnp.isfinite(m["rms_error_deg_s"])
     m["diverged"] = diverged
+    # A diverged run never settles, and its share of saturated samples means nothing:
+    # NaN, not a number that reads as a result.
+    for k in ("settling_time_s", "saturated_fraction", "observer_convergence_s"):
+        if k in m:
+            m[k] = jnp.where(diverged, jnp.nan, m[k])
     return m
 
 

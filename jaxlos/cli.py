@@ -39,9 +39,19 @@ def run(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args) or 0
-    except (FileExistsError, ValueError) as e:  # ConfigError is a ValueError
+    except ValueError as e:  # ConfigError and OutDirError are ValueErrors
         print(f"jaxlos {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file that cannot be read or written: the system's reason
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"jaxlos {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # 130 = 128 + SIGINT, what a shell reports for a run stopped by Ctrl-C
+        again = "run the same command with --resume to continue from the last saved step"
+        hint = again if hasattr(args, "resume") else "run it again with --overwrite"
+        print(f"jaxlos {args.command}: interrupted; {hint}", file=sys.stderr)
+        return 130
 
 
 def main(argv=None) -> int:

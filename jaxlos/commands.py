@@ -35,17 +35,29 @@ def parse_set(items, source="--set"):
     return out
 
 
-def run_controllers(path, controllers, overrides=None, dtype=jnp.float64):
-    """Run ``path`` once per controller (same on both axes); returns name -> SimResult."""
+def load_controllers(path, controllers, overrides=None) -> dict:
+    """``path`` with each controller on both axes, validated: name -> `Params`. A name
+    of None keeps the config's controllers (with ``overrides``, such as
+    ``pitch.controller``), under the pitch axis' controller's name."""
     overrides = dict(overrides or {})
     params = {}
-    for name in controllers:  # validate everything before the first compile
-        o = dict(overrides, **{"pitch.controller": name, "yaw.controller": name})
-        params[name] = _config.load_config(path, o)
-    results = {}
-    for name, p in params.items():
-        results[name] = simulate(_cast(p, dtype), trace_every=1)
-    return results, params
+    for name in controllers:
+        o = overrides
+        if name is not None:
+            o = dict(overrides, **{"pitch.controller": name, "yaw.controller": name})
+        p = _config.load_config(path, o)
+        params[name or p.pitch.controller] = p
+    return params
+
+
+def run_controllers(path, controllers, overrides=None, dtype=jnp.float64):
+    """Run ``path`` once per controller (same on both axes); returns name -> SimResult."""
+    params = load_controllers(path, controllers, overrides)  # all checked before a compile
+    return simulate_all(params, dtype), params
+
+
+def simulate_all(params: dict, dtype=jnp.float64) -> dict:
+    return {name: simulate(_cast(p, dtype), trace_every=1) for name, p in params.items()}
 
 
 def _cast(params, dtype):
@@ -89,6 +101,8 @@ def _floats(metrics):
 
 
 def _write_run(out, results, params, title):
+    for old in [*out.glob("rate_*.png"), *out.glob("iq_*.png"), *out.glob("dhat_*.png")]:
+        old.unlink()  # --overwrite: no figure of an earlier run beside these metrics
     metrics = _floats({c: r.metrics for c, r in results.items()})
     _io.write_json(out / "metrics.json", metrics)
     _io.atomic_write(out / "metrics.md", f"# {title}\n\n" + metrics_table(metrics))
@@ -116,18 +130,29 @@ def cmd_simulate(args):
     path = find_config(args.config)
     overrides = parse_set(args.set)
     table = _config.read_toml(path)
+    if args.controller:
+        for key in ("pitch.controller", "yaw.controller"):
+            if key in overrides:
+                raise _config.ConfigError(
+                    "--set", key, "one way to choose the controller: --controller or --set"
+                )
     if args.controller == "all":
         controllers = list(CONTROLLERS)
     elif args.controller:
         controllers = [args.controller]
     else:
-        controllers = [table.get("pitch", {}).get("controller", "sosmc_ftdo")]
+        controllers = [None]  # the config's, after --set
     out = Path(args.out or f"runs/simulate/{path.stem}")
     dtype = jnp.float32 if args.float32 else jnp.float64
     t0 = time.perf_counter()
-    results, params = run_controllers(path, controllers, overrides, dtype)  # validates first
-    out = _io.prepare_out_dir(out, overwrite=args.overwrite)
-    metrics, _ = _write_run(out, results, params, table.get("name", path.stem))
+    params = load_controllers(path, controllers, overrides)
+    from ._sizes import check_simulate
+
+    check_simulate(params, path, args.allow_large)
+    # the folder is claimed (checked, locked) before anything compiles
+    with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
+        results = simulate_all(params, dtype)
+        metrics, _ = _write_run(out, results, params, table.get("name", path.stem))
     print(metrics_table(metrics))
     print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png) "
           f"in {time.perf_counter() - t0:.1f} s")  # fmt: skip
@@ -248,6 +273,8 @@ def register_simulate(sub):
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a config value, e.g. --set noise.gyro_std_deg_s=0")  # fmt: skip
     p.add_argument("--float32", action="store_true", help="simulate in float32")
+    p.add_argument("--allow-large", action="store_true",
+                   help="run past the size limits (steps, traces, delay line)")  # fmt: skip
     p.set_defaults(func=cmd_simulate)
 
 

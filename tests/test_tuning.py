@@ -171,9 +171,10 @@ def test_worse_exact_point_sends_the_run_back_to_the_best(job, problem, tmp_path
     names = problem.tuned.names
     best, best_gains = result.exact_initial, problem.tuned.as_dict(problem.tuned.from_theta(
         problem.tuned.init_theta()))  # fmt: skip
+    restarted = {step for step, _ in result.restarts}  # (step, the chains sent back)
     for row in result.history:
         gains = {n: row[n] for n in names}
-        if row["step"] in result.restarts:
+        if row["step"] in restarted:
             assert not row["exact"] < best
             for n in names:
                 assert gains[n] == pytest.approx(best_gains[n], rel=1e-6), n
@@ -235,7 +236,7 @@ def test_non_finite_step_is_skipped_and_never_the_result(job, problem, tmp_path,
     def flaky(self, theta, eps):
         calls.append(1)
         loss, grad = original(self, theta, eps)
-        if len(calls) == 2:
+        if len(calls) == 3:  # the gradient check at the initial gains is call 1, step 1 call 2
             return float("nan"), grad * np.nan
         return loss, grad
 

@@ -2,6 +2,7 @@
 stamped with the job's hash so ``--resume`` refuses a checkpoint of another job."""
 
 import json
+import zipfile
 from pathlib import Path
 
 import jax
@@ -28,8 +29,12 @@ def load(out, job, method: str):
         with np.load(path) as f:
             arrays = {k: f[k] for k in f.files}
         meta = json.loads(str(arrays.pop("meta")))
-    except (OSError, ValueError, KeyError) as e:
-        raise ConfigError(path, "<file>", f"a readable tuning checkpoint ({e})") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        # the file is left as it is: it may be all there is of a long run
+        raise ConfigError(
+            path, "<file>", f"a readable tuning checkpoint ({type(e).__name__}: {e}); the file "
+            "is kept as it is: move it away, or pass --overwrite to start the job again",
+        ) from None  # fmt: skip
     if meta.get("job_hash") != job.hash:
         raise ConfigError(
             path, "job_hash",

@@ -80,6 +80,23 @@ def _forward(theta, params, static: Static):
     return values, jnp.moveaxis(jac, 1, -1)
 
 
+def _forward_rows(thetas, params, static: Static):
+    """`_forward` with one gain vector per variant, ``thetas`` ``(B, d)``: the lanes of
+    several Adam chains in one batch."""
+    B, d = thetas.shape
+    rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, d, axis=0), params)
+    tangents = jnp.tile(jnp.eye(d, dtype=thetas.dtype), (B, 1))
+
+    def one(triple):
+        th, p1, v = triple
+        return jax.jvp(lambda x: _terms(x, p1, static), (th,), (v,))
+
+    values, jac = map_variants(one, (jnp.repeat(thetas, d, axis=0), rep, tangents))
+    values = values.reshape((B, d) + values.shape[1:])[:, 0]
+    jac = jac.reshape((B, d) + jac.shape[1:])
+    return values, jnp.moveaxis(jac, 1, -1)
+
+
 def _reverse(theta, params, cotangent, static: Static):
     """Values ``(B, A, T)`` and ``d/dtheta sum(cotangent * values)``."""
 
@@ -134,7 +151,7 @@ class Evaluator:
         self._cache = {}
 
     def static(self, kind: str, group) -> Static:
-        if kind == "forward":
+        if kind in ("forward", "forward_rows"):
             return Static(self.tuned, self.metrics, self.axes, group.window)
         if kind == "reverse":
             return Static(self.tuned, self.metrics, self.axes, group.window, True)
@@ -186,7 +203,8 @@ class Evaluator:
         key = (kind, gi, extra)
         if key in self._cache:
             return self._cache[key]
-        fn = {"forward": _forward, "reverse": _reverse, "population": _population}[kind]
+        fn = {"forward": _forward, "forward_rows": _forward_rows, "reverse": _reverse,
+              "population": _population}[kind]  # fmt: skip
         static = self.static(kind, self.vset.groups[gi])
         chunk = n_rows
         while True:
@@ -268,27 +286,68 @@ class Evaluator:
         theta = jnp.asarray(theta, self.dtype)
         loss, grad = 0.0, jnp.zeros_like(theta)
         self.dropped = 0
-        robust = self.job.gradient.robust and self.job.gradient.mode == "forward"
-        for gi, group in enumerate(self.vset.groups):
+        for gi in range(len(self.vset.groups)):
             params = self.smoothed(gi, factor)
             if self.job.gradient.mode == "forward":
                 values, jac = self._forward(gi, theta, params)
+                obj, g, dropped = self._combine(gi, values, jac)
             else:
                 values = self.population_values(theta[None], factor)[gi][0]
-            obj, cot = objective_and_cotangent(
-                values, self.scales[gi], self.weights, group.slices, group.weights,
-                self.job.objective,
-            )  # fmt: skip
-            if robust:
-                shares = np.asarray(jnp.einsum("bat,batd->bd", cot, jac), dtype=float)
-                g, dropped = robust_sum(shares, self.job.gradient.clip_factor)
-                grad, self.dropped = grad + g, self.dropped + dropped
-            elif self.job.gradient.mode == "forward":
-                grad = grad + jnp.einsum("bat,batd->d", cot, jac)
-            else:
-                grad = grad + self._reverse(gi, theta, params, cot)
-            loss = loss + obj
+                obj, cot = self._objective_and_cotangent(gi, values)
+                g, dropped = self._reverse(gi, theta, params, cot), 0
+            loss, grad, self.dropped = loss + obj, grad + g, self.dropped + dropped
         return float(loss), np.asarray(grad)
+
+    def values_and_grads(self, thetas, factor):
+        """`value_and_grad` of several gain vectors ``thetas`` ``(K, d)`` (forward mode),
+        their lanes in one batch: ``(losses (K,), grads (K, d))``; ``self.dropped``
+        counts the variants left out over all of them."""
+        if self.job.gradient.mode != "forward":
+            raise ValueError("several chains at once need forward mode ([gradient] mode)")
+        thetas = jnp.asarray(thetas, self.dtype)
+        K, d = thetas.shape
+        losses, grads = np.zeros(K), np.zeros((K, d))
+        self.dropped = 0
+        for gi, group in enumerate(self.vset.groups):
+            B = group.size
+            params = self.smoothed(gi, factor)
+            tiled = jax.tree_util.tree_map(
+                lambda x: jnp.tile(x, (K,) + (1,) * (x.ndim - 1)), params
+            )
+            rows_theta = jnp.repeat(thetas, B, axis=0)
+            args = lambda c, th=rows_theta, p=tiled: (th[:c], self._rows(p, np.arange(c)))  # noqa: E731
+            compiled, chunk = self._kernel("forward_rows", gi, args, K * B, (K,))
+            vals, jacs = [], []
+            for c in split_chunks(K * B, chunk):
+                rows = np.minimum(np.arange(c.lo, c.lo + c.size), K * B - 1)
+                v, j = compiled(rows_theta[rows], self._rows(tiled, rows))
+                vals.append(v[: c.hi - c.lo]), jacs.append(j[: c.hi - c.lo])
+            values, jac = jnp.concatenate(vals), jnp.concatenate(jacs)
+            self.variant_steps += K * d * B * group.steps_per_variant
+            for k in range(K):
+                part = slice(k * B, (k + 1) * B)
+                obj, g, dropped = self._combine(gi, values[part], jac[part])
+                losses[k] += obj
+                grads[k] += np.asarray(g)
+                self.dropped += dropped
+        return losses, grads
+
+    def _objective_and_cotangent(self, gi, values):
+        group = self.vset.groups[gi]
+        return objective_and_cotangent(
+            values, self.scales[gi], self.weights, group.slices, group.weights,
+            self.job.objective,
+        )  # fmt: skip
+
+    def _combine(self, gi, values, jac):
+        """``(objective, gradient, variants dropped)`` of group ``gi`` from forward-mode
+        values ``(B, A, T)`` and Jacobian ``(B, A, T, d)``."""
+        obj, cot = self._objective_and_cotangent(gi, values)
+        if self.job.gradient.robust:
+            shares = np.asarray(jnp.einsum("bat,batd->bd", cot, jac), dtype=float)
+            g, dropped = robust_sum(shares, self.job.gradient.clip_factor)
+            return obj, g, dropped
+        return obj, jnp.einsum("bat,batd->d", cot, jac), 0
 
     def _forward(self, gi, theta, params):
         group = self.vset.groups[gi]

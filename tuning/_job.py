@@ -96,6 +96,7 @@ class Optimizer:
     eval_every: int
     select: str  # "best_exact" | "last"
     screen: int  # exact-model candidates scored to choose the start (0 or 1: the init)
+    starts: int = 1  # Adam chains run side by side from the screen's best candidates
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,7 @@ class Gradient:
     memory_budget_mb: float
     robust: bool  # forward mode: clip each variant's share of the gradient, drop NaN ones
     clip_factor: float  # ... at this multiple of the median share
+    estimator: str = "auto"  # "auto": zeroth-order where the start check fails; "first"
 
 
 @dataclass(frozen=True)
@@ -346,7 +348,10 @@ def _optimizer(root: _Reader) -> Optimizer:
         eval_every=int(o.number("eval_every", 5, positive=True, integer=True)),
         select=o.string("select", "best_exact", ("best_exact", "last")),
         screen=int(o.number("screen", 0, nonnegative=True, integer=True)),
+        starts=int(o.number("starts", 1, positive=True, integer=True)),
     )
+    if opt.starts > max(opt.screen, 1):
+        raise o.error("starts", f"at most the screened candidates ({opt.screen})", opt.starts)
     o.done()
     return opt
 
@@ -359,6 +364,7 @@ def _gradient(root: _Reader) -> Gradient:
         memory_budget_mb=float(g.number("memory_budget_mb", 2048, positive=True)),
         robust=g.boolean("robust", True),
         clip_factor=float(g.number("clip_factor", 3.0, positive=True)),
+        estimator=g.string("estimator", "auto", ("auto", "first")),
     )
     g.done()
     return out

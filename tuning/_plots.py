@@ -52,11 +52,11 @@ def convergence(result, path):
                  label="skipped (non-finite)")  # fmt: skip
     for i, r in enumerate(getattr(result, "restarts", [])):
         top.axvline(
-            r,
+            r[0],  # (step, the chains sent back)
             color="tab:red",
             ls=":",
             lw=0.8,
-            label="worse: back to the best, optimizer restarted" if i == 0 else None,
+            label="worse: back to its best, optimizer restarted" if i == 0 else None,
         )
     top.set_yscale("log")
     top.set_ylabel("training objective")

@@ -220,6 +220,8 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
             "widths": result.widths,
         },
         "train_objective_exact": {INITIAL: result.exact_initial, TUNED: result.exact_final},
+        "gradient": {"estimator": getattr(result, "estimator", "first"),
+                     "checks": _json_checks(getattr(result, "checks", []))},
     }
     report = {
         "job": job.name, "job_file": str(job.source), "job_hash": job.hash,
@@ -299,11 +301,51 @@ def _markdown(job, report) -> str:
         f"- variant-steps simulated (current-loop periods x variants): {c['variant_steps']:.3e}",
         f"- wall-clock {c['wall_clock_s']:.1f} s, compile {c['compile_s']:.1f} s apart",
         f"- skipped steps (non-finite loss or gradient): {c['skipped_steps'] or 'none'}",
-        "", *_widths_md(c.get("smoothing")),
+        "", *_widths_md(c.get("smoothing")), *_checks_md(c.get("gradient")),
         "Plots: `convergence.png`, `rate_response_<scenario>.png`. Tuned configs for "
         "`jaxlos simulate`: `tuned_<scenario>.toml`.", "",
     ]  # fmt: skip
     return "\n".join(lines)
+
+
+def _json_checks(checks) -> list:
+    """Gradient checks with their step sizes as strings (JSON keys)."""
+    out = []
+    for c in checks:
+        c = dict(c)
+        for k in ("fd", "cosine"):
+            c[k] = {f"{h:g}": v for h, v in c[k].items()}
+        out.append(c)
+    return out
+
+
+def _checks_md(g) -> list:
+    """Does the gradient point where the exact model improves? (`tuning._check`)"""
+    if not g or not g.get("checks"):
+        return []
+    from ._check import MIN_COSINE
+
+    steps = list(g["checks"][0]["cosine"])
+    lines = ["## Gradient check", "",
+             "The tuner's gradient against a central finite difference of the exact "
+             "model's training objective (cosine at each step size h, in log-gain units); "
+             "whether a 1e-12 step moves the smoothed loss linearly (slope over 1e-12 / "
+             "over 1e-9, float64; `jaxlos tune --check-gradient` runs it); the smoothing "
+             f"bias. Informative: every cosine >= {MIN_COSINE:g} and not chaotic.", "",
+             "| point | " + " | ".join(f"cosine h={h}" for h in steps)
+             + " | 1e-12 step | bias | informative |",
+             "|---|" + "---|" * (len(steps) + 3)]  # fmt: skip
+    for c in g["checks"]:
+        chaos = "not run" if c["linear"] is None else (
+            f"{'linear' if c['linear'] else 'chaotic'} ({c['tiny_slope_ratio']:.3g})")  # fmt: skip
+        cos = " | ".join(f"{c['cosine'][h]:+.2f}" for h in steps)
+        lines.append(f"| {c['where']} | {cos} | {chaos} | {100 * c['bias']:+.1f}% | "
+                     f"{'yes' if c['informative'] else 'no'} |")  # fmt: skip
+    if g["estimator"] == "zeroth":
+        lines += ["", "The gradient was uninformative at the start: the run stepped "
+                  "along zeroth-order (Gaussian-smoothing) estimates of the exact "
+                  "objective."]  # fmt: skip
+    return lines + [""]
 
 
 def _widths_md(sm) -> list:

@@ -9,6 +9,7 @@ skipped (no update) and reported, never returned.
 """
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import jax
@@ -38,6 +39,8 @@ class Result:
     screen: dict | None = None  # the exact-model screen that chose the starting point
     restarts: list = field(default_factory=list)  # steps sent back to the best point
     widths: dict = field(default_factory=dict)  # scenario -> site -> width at factor 1
+    checks: list = field(default_factory=list)  # gradient checks (`tuning._check`), as dicts
+    estimator: str = "first"  # what the gradient run stepped along: "first" | "zeroth"
 
 
 def make_optimizer(job) -> optax.GradientTransformation:
@@ -91,57 +94,97 @@ def exact_objective(ev, theta) -> float:
     return float(ev.objective_of(ev.population_values(np.asarray(theta)[None], 0.0))[0])
 
 
-def screen(ev, job, tuned):
+def screen(ev, job, tuned, keep: int = 1):
     """Score ``optimizer.screen`` gain vectors on the exact model in one batched call (the
-    initial gains and log-uniform draws within the bounds); ``(best theta, its objective,
-    summary)``. The landscape is not convex (at Table I's gains Cases 1-2 improve with a
-    larger k1, while the better basin lies at a far smaller one): gradient descent
-    refines the best screened point."""
+    initial gains and log-uniform draws within the bounds); ``(the best ``keep`` thetas,
+    their objectives, summary)``. The landscape is not convex (at Table I's gains Cases
+    1-2 improve with a larger k1, while the better basin lies at a far smaller one):
+    gradient descent refines the best screened points."""
     n = job.optimizer.screen
     lower, upper = tuned.bounds()
     rng = np.random.default_rng([job.train.seed, 0x5C2EE1])
     thetas = np.vstack([tuned.init_theta(), rng.uniform(lower, upper, (n - 1, tuned.size))])
     scores = ev.objective_of(ev.population_values(thetas, 0.0))
     scores = np.where(np.isfinite(scores), scores, np.inf)
-    i = int(np.argmin(scores))
+    order = np.argsort(scores, kind="stable")[:keep]
+    i = int(order[0])
     summary = dict(candidates=n, best=float(scores[i]), initial=float(scores[0]),
-                   best_gains=tuned.as_dict(tuned.from_theta(thetas[i])))  # fmt: skip
-    return thetas[i], float(scores[i]), summary
+                   best_gains=tuned.as_dict(tuned.from_theta(thetas[i])),
+                   starts=[float(scores[j]) for j in order])  # fmt: skip
+    return thetas[order], scores[order], summary
 
 
-def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Result:
-    """Gradient tuning of ``problem``; checkpoints in ``out``; ``on_step(step)`` is called
-    after each step (tests use it to interrupt a run)."""
+def zeroth_order(ev, job, thetas, key, pairs: int, sigma: float):
+    """Gaussian-smoothing estimates of the exact objective's gradient at each of
+    ``thetas`` ``(K, d)``: ``mean_i (L(t + s u_i) - L(t - s u_i)) / (2 s) u_i`` over
+    ``pairs`` antithetic directions, all in one exact-model call (padded to the screen's
+    size, so that it reuses the screen's compiled kernel). ``(losses (K,), grads)``."""
+    K, d = thetas.shape
+    u = np.asarray(jax.random.normal(key, (K, pairs, d)), float)
+    cand = np.concatenate([thetas[:, None] + sigma * u, thetas[:, None] - sigma * u], axis=1)
+    cand = np.vstack([cand.reshape(-1, d), thetas])
+    n = len(cand)
+    size = max(n, job.optimizer.screen)
+    padded = np.vstack([cand, np.repeat(thetas[:1], size - n, axis=0)])
+    obj = ev.objective_of(ev.population_values(padded, 0.0))[:n]
+    plus = obj[: K * 2 * pairs].reshape(K, 2 * pairs)[:, :pairs]
+    minus = obj[: K * 2 * pairs].reshape(K, 2 * pairs)[:, pairs:]
+    diff = np.where(np.isfinite(plus - minus), plus - minus, 0.0)
+    grads = np.einsum("kp,kpd->kd", diff / (2 * sigma), u) / pairs
+    return obj[K * 2 * pairs :], grads
+
+
+def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
+             check_chaos=False) -> Result:  # fmt: skip
+    """Gradient tuning of ``problem`` with ``optimizer.starts`` Adam chains side by side;
+    checkpoints in ``out``; ``on_step(step)`` is called after each step (tests use it to
+    interrupt a run). At the start the gradient is checked against finite differences
+    of the exact model (`tuning._check`); where it is uninformative the run warns and
+    steps along zeroth-order estimates of the exact objective instead. ``check_chaos``
+    adds the float64 chaos test to the checks (one more compile)."""
     ev = problem.evaluator("train")
     tuned = problem.tuned
     dtype = problem.dtype
     opt, lr_schedule = make_optimizer(job)
+    K = job.optimizer.starts
     theta0 = tuned.init_theta()
     saved = _checkpoint.load(out, job, "grad") if resume else None  # before any compile
 
     exact0 = initial_scores(ev, theta0)
-    theta = jnp.asarray(theta0, dtype)
-    opt_state = opt.init(theta)
+    thetas = jnp.asarray(np.repeat(theta0[None], K, axis=0), dtype)
+    opt_state = jax.vmap(opt.init)(thetas)
     key = jax.random.key(job.train.seed)
     state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
-                 variant_steps=0, compile_s=0.0, screen=None, restarts=[])  # fmt: skip
+                 variant_steps=0, compile_s=0.0, screen=None, restarts=[], checks=[],
+                 estimator="first", chain_best=[exact0] * K)  # fmt: skip
     best_theta = np.asarray(theta0)
+    chain_best_theta = np.repeat(theta0[None], K, axis=0)
     if saved is not None:
         meta, arrays = saved
         state.update({k: meta.get(k, v) for k, v in state.items()})
-        theta = jnp.asarray(arrays["theta"], dtype)
+        thetas = jnp.asarray(arrays["thetas"], dtype)
         best_theta = arrays["best_theta"]
+        chain_best_theta = arrays["chain_best_theta"]
         opt_state = _checkpoint.restore_tree("opt", opt_state, arrays)
         key = _checkpoint.restore_tree("key", key, arrays)
     ev.variant_steps = state["variant_steps"]
     compile_before = state["compile_s"]  # compile time of the runs before a resume
     clock = Clock(ev, state["elapsed"])
-    if saved is None and job.optimizer.screen > 1:
-        start, exact, state["screen"] = screen(ev, job, tuned)
-        state["screen"]["elapsed_s"] = clock.tick()
-        theta, opt_state = jnp.asarray(start, dtype), opt.init(jnp.asarray(start, dtype))
-        if exact < state["best"]:
-            state["best"], best_theta = exact, np.asarray(start)
+    if saved is None:
+        if job.optimizer.screen > 1:
+            starts, scores, state["screen"] = screen(ev, job, tuned, K)
+            state["screen"]["elapsed_s"] = clock.tick()
+            if len(starts) < K:  # fewer candidates than chains: repeat the best
+                starts = np.vstack([starts, np.repeat(starts[:1], K - len(starts), axis=0)])
+                scores = np.concatenate([scores, np.repeat(scores[:1], K - len(scores))])
+            thetas = jnp.asarray(starts, dtype)
+            opt_state = jax.vmap(opt.init)(thetas)
+            chain_best_theta, state["chain_best"] = np.asarray(starts), scores.tolist()
+            if scores[0] < state["best"]:
+                state["best"], best_theta = float(scores[0]), np.asarray(starts[0])
+        state["estimator"] = _choose_estimator(job, problem, ev, np.asarray(thetas[0]), state,
+                                               check_chaos)  # fmt: skip
+        state["checks_elapsed_s"] = clock.tick()
     steps = job.optimizer.steps
     bar = _bar(job, steps, state["step"], progress)
 
@@ -150,67 +193,143 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None) -> Re
             out, job, "grad",
             dict(state, elapsed=clock.elapsed, variant_steps=ev.variant_steps,
                  compile_s=compile_before + ev.compile_s),
-            theta=np.asarray(theta), best_theta=np.asarray(best_theta),
+            thetas=np.asarray(thetas), best_theta=np.asarray(best_theta),
+            chain_best_theta=np.asarray(chain_best_theta),
             **_checkpoint.tree_arrays("opt", opt_state), **_checkpoint.tree_arrays("key", key),
         )  # fmt: skip
 
+    update = jax.vmap(opt.update)
     for k in range(state["step"], steps):
         factor = job.smoothing.factor(k, steps)
-        last_restart = state["restarts"][-1] if state["restarts"] else 0
+        last_restart = state["restarts"][-1][0] if state["restarts"] else 0
         seeds = None
+        key, sub, zkey = jax.random.split(key, 3)
         if job.train.resample_seeds:
-            key, sub = jax.random.split(key)
             seeds = _new_seeds(sub, problem.train)
-        loss, grad = _value_and_grad(ev, problem.train, theta, factor, seeds)
-        grad_norm = float(np.linalg.norm(grad))
-        finite = np.isfinite(loss) and np.all(np.isfinite(grad))
-        if finite:
-            updates, opt_state = opt.update(jnp.asarray(grad, dtype), opt_state, theta)
-            theta = tuned.project(optax.apply_updates(theta, updates))
+        if state["estimator"] == "zeroth":
+            losses, grads = _with_seeds(ev, problem.train, seeds, zeroth_order, ev, job,
+                                        np.asarray(thetas, float), zkey, ZEROTH_PAIRS,
+                                        ZEROTH_SIGMA)  # fmt: skip
+        elif K == 1:
+            loss, grad = _with_seeds(ev, problem.train, seeds, ev.value_and_grad, thetas[0],
+                                     factor)  # fmt: skip
+            losses, grads = np.asarray([loss]), np.asarray(grad)[None]
         else:
+            losses, grads = _with_seeds(ev, problem.train, seeds, ev.values_and_grads, thetas,
+                                        factor)  # fmt: skip
+        finite = np.isfinite(losses) & np.all(np.isfinite(grads), axis=1)
+        safe = jnp.asarray(np.where(finite[:, None], grads, 0.0), dtype)
+        updates, new_state = update(safe, opt_state, thetas)
+        moved = tuned.project(optax.apply_updates(thetas, updates))
+        thetas = _where_chains(finite, moved, thetas)  # a non-finite chain does not move
+        opt_state = _where_chains(finite, new_state, opt_state)
+        if not finite.all():
             state["skipped"].append(k + 1)
-        row = dict(step=k + 1, loss=loss, grad_norm=grad_norm, factor=factor,
-                   lr=float(lr_schedule(k - last_restart)), skipped=int(not finite),
+        lead = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
+        row = dict(step=k + 1, loss=float(losses[lead]), factor=factor,
+                   grad_norm=float(np.linalg.norm(grads[lead])),
+                   lr=float(lr_schedule(k - last_restart)), skipped=int((~finite).sum()),
                    dropped=getattr(ev, "dropped", 0), exact="")  # fmt: skip
         if (k + 1) % job.optimizer.eval_every == 0 or k + 1 == steps:
-            exact = exact_objective(ev, theta)
-            row["exact"] = exact
-            if np.isfinite(exact) and (exact < state["best"] or job.optimizer.select == "last"):
-                state["best"], state["best_step"] = exact, k + 1
-                best_theta = np.asarray(theta)
-            elif job.optimizer.select != "last":
-                # Worse than the best exact-model point so far: the smoothed model's
-                # gradients are only locally informative (the loop is close to chaotic),
-                # so the run goes back there with the optimizer restarted (fresh moments,
-                # schedule from the top: a warm restart). Measured on the default job:
-                # held-out 1.439 -> 1.354 on one device, 1.826 -> 1.605 on two.
-                theta = jnp.asarray(best_theta, dtype)
-                opt_state = opt.init(theta)
-                state["restarts"].append(k + 1)
+            exact = ev.objective_of(ev.population_values(np.asarray(thetas), 0.0))
+            exact = np.where(np.isfinite(exact), exact, np.inf)
+            row["exact"] = float(exact.min())
+            last = job.optimizer.select == "last"
+            if last or exact.min() < state["best"]:
+                state["best"], state["best_step"] = float(exact.min()), k + 1
+                best_theta = np.asarray(thetas[int(np.argmin(exact))])
+            better = exact < np.asarray(state["chain_best"])
+            for c in np.flatnonzero(better | last):
+                state["chain_best"][c] = float(exact[c])
+                chain_best_theta[c] = np.asarray(thetas[c])
+            back = ~(better | last)
+            if back.any():
+                # Worse than the chain's best exact-model point so far: the smoothed
+                # model's gradients are only locally informative, so the chain goes back
+                # there with its optimizer restarted (a warm restart).
+                thetas = _where_chains(back, jnp.asarray(chain_best_theta, dtype), thetas)
+                opt_state = _where_chains(back, jax.vmap(opt.init)(thetas), opt_state)
+                state["restarts"].append([k + 1, np.flatnonzero(back).tolist()])
         row.update(variant_steps=ev.variant_steps, elapsed_s=clock.tick(),
-                   **tuned.as_dict(tuned.from_theta(np.asarray(theta))))  # fmt: skip
+                   **tuned.as_dict(tuned.from_theta(np.asarray(thetas[lead]))))  # fmt: skip
         state["history"].append(row)
         state["step"] = k + 1
         if (k + 1) % job.optimizer.checkpoint_every == 0 or k + 1 == steps:
             checkpoint()
         bar.update(1)
-        bar.set_postfix(loss=f"{loss:.4g}", grad=f"{grad_norm:.3g}", factor=f"{factor:.2g}",
-                        exact=f"{state['best']:.4g}", skipped=len(state["skipped"]))  # fmt: skip
+        bar.set_postfix(loss=f"{row['loss']:.4g}", grad=f"{row['grad_norm']:.3g}",
+                        factor=f"{factor:.2g}", exact=f"{state['best']:.4g}",
+                        skipped=len(state["skipped"]))  # fmt: skip
         if on_step is not None:
             on_step(k + 1)
     bar.close()
+    if saved is None or not any(c.get("where") == "result" for c in state["checks"]):
+        if state["estimator"] == "first" and job.optimizer.steps:
+            _record_check(problem, ev, best_theta, job.smoothing.factor(steps - 1, steps),
+                          "result", state, check_chaos, pad=job.optimizer.screen)  # fmt: skip
     return finish("grad", ev, clock, state, best_theta, theta0, exact0, compile_before,
-                  screen=state["screen"], restarts=state["restarts"])  # fmt: skip
+                  screen=state["screen"], restarts=state["restarts"], checks=state["checks"],
+                  estimator=state["estimator"])  # fmt: skip
 
 
-def _value_and_grad(ev, vset, theta, factor, seeds):
+ZEROTH_PAIRS = 6  # antithetic directions per zeroth-order estimate
+ZEROTH_SIGMA = 0.05  # their length, theta (log-gain) units
+
+
+def _record_check(problem, ev, theta, factor, where, state, check_chaos, pad):
+    from . import _check
+
+    ev64 = _check.float64_twin(problem, ev) if check_chaos else None
+    c = _check.check_gradient(ev, theta, factor, where, ev64=ev64, pad_to=pad)
+    state["checks"].append(c.as_dict())
+    return c
+
+
+def _choose_estimator(job, problem, ev, theta, state, check_chaos) -> str:
+    """Check the gradient at the start (the initial gains and the screened point) and
+    pick what the run steps along: the tuner's gradient where it is informative, else
+    zeroth-order estimates of the exact objective (with a warning)."""
+    from . import _check
+
+    factor = job.smoothing.factor(0, max(job.optimizer.steps, 1))
+    pad = job.optimizer.screen
+    where = ["initial"] + (["screened"] if state["screen"] else [])
+    points = {"initial": problem.tuned.init_theta(), "screened": theta}
+    checks = [_record_check(problem, ev, points[w], factor, w, state, check_chaos, pad)
+              for w in where]  # fmt: skip
+    start = checks[-1]
+    if start.informative or job.gradient.estimator == "first":
+        return "first"
+    warnings.warn(
+        f"tune {job.name}: the gradient is uninformative at the start "
+        f"({_check.describe(start)}); stepping along zeroth-order estimates of the exact "
+        f"objective ({ZEROTH_PAIRS} antithetic pairs, sigma {ZEROTH_SIGMA}) instead",
+        UninformativeGradient, stacklevel=2,
+    )  # fmt: skip
+    return "zeroth"
+
+
+class UninformativeGradient(UserWarning):
+    """The tuner's gradient does not point where the exact model improves."""
+
+
+def _where_chains(mask, new, old):
+    """Per chain (the leading axis of every leaf), ``new`` where ``mask`` else ``old``."""
+    mask = jnp.asarray(mask)
+    return jax.tree_util.tree_map(
+        lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old
+    )
+
+
+def _with_seeds(ev, vset, seeds, fn, *args):
+    """``fn(*args)`` with the training set's gyro-noise seeds replaced by ``seeds``."""
     if seeds is None:
-        return ev.value_and_grad(theta, factor)
+        return fn(*args)
     original = ev.vset
     try:
         groups = tuple(_scenarios.with_seeds(g, s) for g, s in zip(vset.groups, seeds))
         ev.vset = _replace_groups(vset, groups)
-        return ev.value_and_grad(theta, factor)
+        return fn(*args)
     finally:
         ev.vset = original
 

@@ -3,7 +3,8 @@
 import time
 from pathlib import Path
 
-from jaxlos._io import prepare_out_dir, write_json
+from jaxlos._io import claim_out_dir, write_json
+from jaxlos._sizes import check_tune
 
 from . import _checkpoint, _report
 from ._cmaes import run_cmaes
@@ -18,11 +19,12 @@ def default_out(job, method: str) -> Path:
 
 
 def tune(job, out=None, method=None, resume=False, overwrite=False, progress=True,
-         on_step=None, report=True):  # fmt: skip
+         on_step=None, report=True, allow_large=False, check_gradient=False):  # fmt: skip
     """Run ``job`` (a `tuning.Job`) into ``out``; returns ``(result, report_dict)``.
 
     Every input problem (job keys, scenario files, held-out set, a checkpoint of another
-    job with ``resume``) raises before anything compiles.
+    job with ``resume``, a job past the size limits without ``allow_large``) raises before
+    anything compiles; ``out`` is locked for one writer while the job runs.
     """
     method = method or job.method
     if method not in METHODS:
@@ -31,14 +33,20 @@ def tune(job, out=None, method=None, resume=False, overwrite=False, progress=Tru
         raise ValueError("--resume and --overwrite exclude each other")
     out = Path(out) if out is not None else default_out(job, method)
     t0 = time.perf_counter()
+    check_tune(job, allow_large)  # before any variant is drawn
     problem = prepare(job)
     if resume:
         _checkpoint.load(out, job, method)  # refuse a foreign checkpoint before compiling
-    out = prepare_out_dir(out, overwrite=overwrite, resume=resume)
+    with claim_out_dir(out, overwrite=overwrite, resume=resume) as (out, _):
+        extra = {"check_chaos": True} if check_gradient and method == "grad" else {}
+        return _run(job, problem, method, out, resume, progress, on_step, report, t0, extra)
+
+
+def _run(job, problem, method, out, resume, progress, on_step, report, t0, extra=None):
     if not resume:
         (out / _checkpoint.NAME).unlink(missing_ok=True)
     result = METHODS[method](job, problem, out, resume=resume, progress=progress,
-                             on_step=on_step)  # fmt: skip
+                             on_step=on_step, **(extra or {}))  # fmt: skip
     _report.write_history(out, result.history)
     _report.tuned_configs(job, problem, result.theta, out)
     summary = None

@@ -5,6 +5,7 @@ Registered through the ``jaxlos.commands`` entry point (jaxlos never imports tun
 from jaxlos import find_config
 from jaxlos.cli import HelpFormatter
 
+from ._check import describe_dict
 from ._job import DEFAULT_JOB, load_job
 
 
@@ -26,6 +27,11 @@ def register(subparsers):
                    help="gradient descent or the CMA-ES baseline (default: the job's)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="replace the files in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--allow-large", action="store_true",
+                   help="run past the size limits (variants, variant-steps)")  # fmt: skip
+    p.add_argument("--check-gradient", action="store_true",
+                   help="also run the float64 chaos test in the gradient checks (one more "
+                   "compile); the checks are printed and go to report.md")  # fmt: skip
     p.set_defaults(func=cmd_tune)
 
 
@@ -34,7 +40,8 @@ def cmd_tune(args):
 
     job = load_job(None if args.job is None else find_config(args.job))
     _, report = tune(job, args.out, args.method, resume=args.resume, overwrite=args.overwrite,
-                     progress=not args.no_progress)  # fmt: skip
+                     progress=not args.no_progress, allow_large=args.allow_large,
+                     check_gradient=args.check_gradient)  # fmt: skip
     _print_summary(job, report)
 
 
@@ -52,4 +59,6 @@ def _print_summary(job, report):
           f"{c['variant_steps']:.3g} variant-steps; whole job {t['total_s']:.1f} s")  # fmt: skip
     if c["skipped_steps"]:
         print(f"skipped steps (non-finite loss or gradient): {c['skipped_steps']}")
+    for check in report["cost"].get("gradient", {}).get("checks", []):
+        print("gradient check, " + describe_dict(check))
     print(f"wrote {report['out']}/")

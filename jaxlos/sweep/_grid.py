@@ -173,6 +173,11 @@ def _classify(spec, table, key, values, where, src, grid_axis) -> str:
     try:
         _load(_with(table, {key: values[0]}, src), src)
     except ConfigError as e:
+        if _takes_numbers(table, key, src):  # the key is fine: its value is not
+            raise ConfigError(
+                spec.source, f"{where} ({key})",
+                f"values the config accepts ({e.key}: {e.expected})", values[0].item(),
+            ) from None  # fmt: skip
         raise ConfigError(
             spec.source,
             f"{where}.key",
@@ -213,6 +218,16 @@ def _classify(spec, table, key, values, where, src, grid_axis) -> str:
                 )
             return "meta"
     return "plain"
+
+
+def _takes_numbers(table, key, src) -> bool:
+    """Whether ``key`` is a numeric key of the config at all (it loads at 1, a value
+    most numeric keys accept), so that a refused axis value is reported as a value."""
+    try:
+        _load(_with(table, {key: 1}, src), src)
+    except (ConfigError, TypeError, ValueError):
+        return False
+    return True
 
 
 def _batch(spec, table, sel, columns, kinds, src) -> Params:

@@ -7,10 +7,13 @@ spread over all of them, and process 0 writes the files (``out`` must be a folde
 host can read, for ``resume``).
 """
 
+import contextlib
+import json
 import math
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -19,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from .. import _io
+from .. import _io, _sizes
 from .._config import ConfigError
 from .._devices import map_variants, variant_sharding
 from .._loop import init_state, simulate
@@ -222,14 +225,22 @@ def _chunk_path(out, index):
     return Path(out) / "chunks" / f"chunk_{index:05d}.npz"
 
 
-def _load_chunk(path, spec_hash, rows):
+def _load_chunk(path, spec_hash, rows, columns):
+    """``(metrics, why)``: the chunk's saved metrics, or None and why not ("missing",
+    "damaged": truncated, emptied, garbled, of another plan, or without the ``columns``
+    every chunk has). Such a chunk is run again."""
+    if not Path(path).exists():
+        return None, "missing"
     try:
         with np.load(path) as z:
             if str(z["spec_hash"]) != spec_hash or not np.array_equal(z["rows"], rows):
-                return None
-            return {k: z[k] for k in z.files if k not in ("spec_hash", "rows")}
-    except (OSError, ValueError, KeyError):
-        return None  # a damaged chunk is run again
+                return None, "damaged"
+            got = {k: z[k] for k in z.files if k not in ("spec_hash", "rows")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None, "damaged"
+    if not set(columns) <= set(got) or any(np.shape(v) != (len(rows),) for v in got.values()):
+        return None, "damaged"
+    return got, "ok"
 
 
 def _manifest(spec, variants, chunks, budget, n_dev):
@@ -247,18 +258,26 @@ def _manifest(spec, variants, chunks, budget, n_dev):
 
 def _resume_plan(out: Path, spec: SweepSpec, variants):
     """The chunks of the sweep that made ``out`` (None for a fresh folder)."""
-    import json
-
     path = out / "sweep.json"
     if not path.exists():
-        if out.exists() and any(out.iterdir()):
+        if out.exists() and _io.entries(out):
             raise ConfigError(
                 spec.source,
                 "--resume",
                 f"an output folder made by 'jaxlos sweep'; {out} has no sweep.json",
             )
         return None
-    manifest = json.loads(path.read_text())
+    def damaged(e):
+        return ConfigError(
+            path, "<file>", f"the sweep.json that 'jaxlos sweep' writes ({type(e).__name__}: "
+            f"{e}); use another --out, or --overwrite to start again",
+        )  # fmt: skip
+
+    try:
+        manifest = json.loads(path.read_text())
+        manifest.get("spec_hash")
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError) as e:
+        raise damaged(e) from None
     if manifest.get("spec_hash") != spec.hash:
         raise ConfigError(
             spec.source,
@@ -267,7 +286,10 @@ def _resume_plan(out: Path, spec: SweepSpec, variants):
             f"({manifest.get('spec')}, hash {str(manifest.get('spec_hash'))[:12]} != "
             f"{spec.hash[:12]}): use another --out, or --overwrite to start again",
         )
-    chunks = [Chunk(*c) for c in manifest["chunks"]]
+    try:
+        chunks = [Chunk(*c) for c in manifest["chunks"]]
+    except (KeyError, TypeError) as e:
+        raise damaged(e) from None
     sizes = [len(g.rows) for g in variants.groups]
     if sum(c.hi - c.lo for c in chunks) != variants.n or max(c.group for c in chunks) >= len(sizes):
         raise ConfigError(spec.source, "--resume", f"a consistent {path}")
@@ -284,6 +306,7 @@ def run_sweep(
     progress=True,
     plots=True,
     on_chunk=None,
+    allow_large=False,
 ) -> SweepResult:
     """Run a sweep: every variant's metrics as a table (and files under ``out``).
 
@@ -295,13 +318,15 @@ def run_sweep(
         memory_budget_gb: per device; overrides the spec's.
         devices: the devices to shard over (default: all visible).
         on_chunk: called as ``on_chunk(chunk_index)`` after each chunk is saved.
+        allow_large: run past the size limits of `jaxlos._sizes`.
     Returns:
         `SweepResult` (``table``: column -> numpy array; ``summary``; ``out``).
     """
     t_start = time.perf_counter()
-    spec = load_spec(spec) if not isinstance(spec, SweepSpec) else spec
+    spec = load_spec(spec, allow_large=allow_large) if not isinstance(spec, SweepSpec) else spec
     dtype = float_dtype(spec.dtype, spec.source)
     variants = build_variants(spec)  # every check happens here, before any compile
+    _sizes.check_sweep(spec, variants, dtype, allow_large)
     devices = list(devices or jax.devices())
     n_dev = len(devices)
     budget = float(memory_budget_gb or spec.memory_budget_gb)
@@ -312,28 +337,47 @@ def run_sweep(
     cap = spec.chunk_size or default_chunk(devices)
     chunks = plan_chunks(sizes, per_variant, budget * 1e9, cap, n_dev, spec.source)
     writer = out is not None and jax.process_index() == 0
+    # Process 0 alone writes, so it alone holds the folder's lock; the others only read
+    # the chunks of a resumed sweep.
+    claim = contextlib.nullcontext((out, None))
+    if writer:
+        if resume:  # refuse another spec's folder before making anything
+            _resume_plan(Path(out), spec, variants)
+        claim = _io.claim_out_dir(out, overwrite=overwrite, resume=resume)
+    with claim as (_, lock):
+        return _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget,
+                      per_variant, progress, plots, on_chunk, t_start, lock)  # fmt: skip
 
+
+def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, per_variant,
+           progress, plots, on_chunk, t_start, lock) -> SweepResult:  # fmt: skip
+    n_dev = len(devices)
     done, results, diverged = set(), {}, 0  # results: column -> array over all variants
+    damaged = []  # chunks found damaged on resume, run again
     if out is not None:
         out = Path(out)
         if resume:
             previous = _resume_plan(out, spec, variants)
             if previous is not None:
                 chunks = previous[0]
-        _io.prepare_out_dir(out, overwrite=overwrite, resume=resume)
-        if not resume:
+        if writer and not resume:
             for old in (out / "chunks").glob("chunk_*.npz"):
                 old.unlink()  # --overwrite: nothing of an earlier sweep is kept
         if writer:
             (out / "chunks").mkdir(exist_ok=True)
             _io.write_json(out / "sweep.json", _manifest(spec, variants, chunks, budget, n_dev))
         if resume:
+            columns = ["diverged", *(f"{a}.rms_error_deg_s" for a in variants.axes)]
             for c in chunks:
-                got = _load_chunk(_chunk_path(out, c.index), spec.hash, _rows(variants, c))
+                got, why = _load_chunk(
+                    _chunk_path(out, c.index), spec.hash, _rows(variants, c), columns
+                )
                 if got is not None:
                     done.add(c.index)
                     _store(results, _rows(variants, c), got, variants.n)
                     diverged += int(np.sum(got["diverged"]))
+                elif why == "damaged":
+                    damaged.append(c.index)
 
     sharding = variant_sharding(devices)
     shared = [shared_leaves(g.params) for g in variants.groups]
@@ -397,6 +441,8 @@ def run_sweep(
         chunk_variants=sorted({c.hi - c.lo for c in chunks}, reverse=True)[:3],
         chunks_resumed=len(chunks) - len(todo),
         chunks_run=len(todo),
+        chunks_damaged_rerun=damaged,
+        lock_taken_over_from_pid=getattr(lock, "stale_pid", None),
         dtype=dtype.name,
         memory_budget_gb_per_device=budget,
         devices=[str(d) for d in devices],

@@ -36,6 +36,7 @@ import numpy as np
 
 from .._config import ConfigError, _Reader, merge, read_toml, split_key
 from .._metrics import METRICS
+from .._sizes import check_sweep_count
 from .._variants import parse_draw
 from ..controllers import CONTROLLERS
 
@@ -126,18 +127,20 @@ def _json_default(x):
 # -- parsing ----------------------------------------------------------------------------
 
 
-def load_spec(path, overrides: dict | None = None) -> "SweepSpec":
+def load_spec(path, overrides: dict | None = None, allow_large=False) -> "SweepSpec":
     """Read and check a sweep spec TOML file. ``overrides`` replace top-level spec keys
     (e.g. ``{"memory_budget_gb": 1.0}``)."""
     path = Path(path)
     table = read_toml(path)
     table.update(overrides or {})
-    return spec_from_dict(table, source=str(path), base_dir=path.parent)
+    return spec_from_dict(table, source=str(path), base_dir=path.parent, allow_large=allow_large)
 
 
-def spec_from_dict(table: dict, source="<dict>", base_dir=".") -> SweepSpec:
-    """Check a spec table; ``config`` may be a path (relative to ``base_dir``) or a table."""
+def spec_from_dict(table: dict, source="<dict>", base_dir=".", allow_large=False) -> SweepSpec:
+    """Check a spec table; ``config`` may be a path (relative to ``base_dir``) or a table.
+    Its variant count is checked (`jaxlos._sizes`) before any axis is built."""
     r = _Reader(source, table)
+    check_sweep_count(table, source, allow_large)
     name = r.raw("name", Path(source).stem if source != "<dict>" else "sweep")
     description = r.raw("description", "")
     cfg = r.raw("config")

@@ -1,7 +1,5 @@
 """The results table on disk: ``results.npz`` (numpy columns) and ``results.csv``."""
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -41,18 +39,9 @@ def csv_text(table: dict) -> str:
 def write_csv(path, table: dict):
     """Stream the CSV to a temporary file in blocks of rows, then rename it into place
     (a million-row table never sits in memory as text)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            for text in _csv_blocks(table):
-                f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with _io.atomic_file(path) as f:
+        for text in _csv_blocks(table):
+            f.write(text)
 
 
 def write_table(out, table: dict):

@@ -14,7 +14,7 @@ def cmd_sweep(args):
     overrides = {}
     if args.memory_budget_gb is not None:
         overrides["memory_budget_gb"] = args.memory_budget_gb
-    spec = load_spec(find_config(args.spec), overrides)
+    spec = load_spec(find_config(args.spec), overrides, allow_large=args.allow_large)
     out = Path(args.out or f"runs/{spec.name}")
     result = run_sweep(
         spec,
@@ -23,8 +23,15 @@ def cmd_sweep(args):
         overwrite=args.overwrite,
         progress=not args.quiet,
         plots=not args.no_plots,
+        allow_large=args.allow_large,
     )
     s = result.summary
+    if s["chunks_damaged_rerun"]:
+        print(f"{len(s['chunks_damaged_rerun'])} damaged chunk(s) in {out}/chunks run again: "
+              + ", ".join(f"chunk_{i:05d}.npz" for i in s["chunks_damaged_rerun"]))  # fmt: skip
+    if s["lock_taken_over_from_pid"]:
+        print(f"took over the lock of {out} left by pid {s['lock_taken_over_from_pid']} "
+              "(no longer running)")  # fmt: skip
     rate = s["variant_steps_per_s"]
     print(
         f"{s['variants']} variants ({s['diverged']} diverged) in {s['wall_s']:.1f} s "
@@ -64,6 +71,11 @@ def register(sub):
         help="memory per device for one chunk (default: the spec's, else 4)",
     )
     p.add_argument("--no-plots", action="store_true", help="write the table only")
+    p.add_argument(
+        "--allow-large",
+        action="store_true",
+        help="run past the size limits (variants, variant-steps, table size)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verbose", action="store_true", help="print the run summary")
     p.set_defaults(func=cmd_sweep)

@@ -1,0 +1,164 @@
+"""Size checks made before anything compiles: what a run will take (variant-steps, bytes
+of one chunk, of the traces, of the results table, the variant count of a sweep), refused
+past a limit with the estimate and the key to change. ``--allow-large`` lifts the limits
+for those who mean it (a sweep's chunks still keep to its memory budget)."""
+
+import dataclasses
+import functools
+import math
+
+import jax
+import numpy as np
+
+from ._config import ConfigError
+
+# About an hour of a sweep on a 16-core CPU at the measured 1e8-3e8 variant-steps/s
+# (benchmarks/README.md); a simulate of one variant runs about 1e7 steps/s.
+MAX_VARIANT_STEPS = 1e12
+MAX_SIMULATE_STEPS = 1e10
+MAX_BYTES = 16e9  # one chunk, the traces of a simulate, the results table, a delay line
+MAX_VARIANTS = 1e8
+ALLOW = "pass --allow-large to run it anyway"
+
+
+class SizeError(ConfigError):
+    """A run past a size limit: ``file: key 'k': expected at most L (...), got an estimate
+    of E``."""
+
+    def __init__(self, source, key, what, estimate, limit, unit=""):
+        self.estimate, self.limit = estimate, limit
+        super().__init__(
+            source, key, f"a run of at most {_num(limit)}{unit} {what} (change '{key}', or "
+            f"{ALLOW})",
+        )  # fmt: skip
+        self.args = (f"{self.args[0]}, got an estimate of {_num(estimate)}{unit}",)
+
+
+def _num(x) -> str:
+    return f"{x:.3g}"
+
+
+def check(source, key, what, estimate, limit, allow_large=False, unit=""):
+    """Refuse ``estimate`` past ``limit`` (unless ``allow_large``)."""
+    if not allow_large and not estimate <= limit:
+        raise SizeError(source, key, what, estimate, limit, unit)
+
+
+def gb(nbytes) -> float:
+    return nbytes / 1e9
+
+
+def steps_of(params) -> int:
+    """Current-loop steps (each ``substeps`` RK4 steps) of one variant's horizon."""
+    sim = params.sim
+    return int(sim.n_rate) * int(sim.n_current) * int(sim.substeps)
+
+
+def delay_bytes(params, itemsize=8) -> int:
+    return int(params.sim.delay) * len(params.axes) * itemsize
+
+
+def trace_bytes(params) -> int:
+    """Bytes of a simulate's traces (every rate-loop sample kept): the traces of one
+    sample, from the traced shapes of a one-sample run, times the samples."""
+    from ._loop import _simulate
+
+    one = dataclasses.replace(
+        params, sim=dataclasses.replace(params.sim, n_rate=1, delay=min(params.sim.delay, 1))
+    )
+    shapes = jax.eval_shape(functools.partial(_simulate, trace_every=1), one).traces
+    leaves = jax.tree_util.tree_leaves(shapes)
+    per_sample = sum(math.prod(x.shape) * x.dtype.itemsize for x in leaves)
+    return int(per_sample) * int(params.sim.n_rate)
+
+
+def check_delay(params, source):
+    """A delay line longer than the horizon: no command would ever arrive, and each step
+    would shift the whole line (no --allow-large for this one)."""
+    if params.sim.delay > params.sim.n_rate:
+        raise ConfigError(
+            source, "sim.delay_samples",
+            f"a delay shorter than the horizon ({params.sim.n_rate} rate-loop samples)",
+            params.sim.delay,
+        )  # fmt: skip
+
+
+def check_simulate(params: dict, source, allow_large=False):
+    """``jaxlos simulate``: steps, traces and delay line of each controller's run."""
+    for p in params.values():
+        check_delay(p, source)
+        check(source, "sim.horizon", "current-loop steps", steps_of(p), MAX_SIMULATE_STEPS,
+              allow_large)  # fmt: skip
+        check(source, "sim.delay_samples", "GB of delay line", gb(delay_bytes(p)),
+              gb(MAX_BYTES), allow_large)  # fmt: skip
+        check(source, "sim.horizon", "GB of traces", gb(trace_bytes(p)), gb(MAX_BYTES),
+              allow_large)  # fmt: skip
+
+
+def grid_count(table: dict) -> tuple:
+    """``(variants, key)`` of a raw sweep spec table, without building its grid: the
+    product of the axis lengths, the Monte Carlo samples and the controllers; ``key`` is
+    the largest factor's key. Malformed entries count as 1 (the spec parser reports them)."""
+    factors = []
+    grid = table.get("grid", [])
+    for i, item in enumerate(grid if isinstance(grid, list) else []):
+        if not isinstance(item, dict):
+            continue
+        values, num = item.get("values"), item.get("num")
+        if isinstance(values, list):
+            factors.append((len(values), f"grid.{i}.values"))
+        elif isinstance(num, (int, float)) and not isinstance(num, bool) and np.isfinite(num):
+            factors.append((max(float(num), 1.0), f"grid.{i}.num"))
+    mc = table.get("monte_carlo")
+    if isinstance(mc, dict):
+        s = mc.get("samples")
+        if isinstance(s, (int, float)) and not isinstance(s, bool) and np.isfinite(s):
+            factors.append((max(float(s), 1.0), "monte_carlo.samples"))
+    c = table.get("controllers")
+    if isinstance(c, list):
+        factors.append((max(len(c), 1), "controllers"))
+    total = math.prod(float(f) for f, _ in factors) if factors else 1.0
+    key = max(factors, key=lambda f: f[0])[1] if factors else "grid"
+    return total, key
+
+
+def check_sweep_count(table: dict, source, allow_large=False):
+    n, key = grid_count(table)
+    check(source, key, "variants", n, MAX_VARIANTS, allow_large)
+
+
+def check_sweep(spec, variants, dtype, allow_large=False):
+    """A built sweep: its variant-steps and its results table."""
+    steps = sum(len(g.rows) * g.steps for g in variants.groups)
+    horizon_key = "sim.horizon" if "sim.horizon" not in spec.axis_keys else "grid (sim.horizon)"
+    check(spec.source, horizon_key, "variant-steps", steps, MAX_VARIANT_STEPS, allow_large)
+    columns = len(variants.columns) + len(variants.axes) * 16 + 1
+    table = variants.n * columns * 8 * 2  # the npz columns and the CSV being written
+    check(spec.source, "grid", "GB of results table", gb(table), gb(MAX_BYTES), allow_large)
+    for g in variants.groups:
+        check_delay(g.params, spec.source)
+        check(spec.source, "sim.delay_samples", "GB of delay line per variant",
+              gb(delay_bytes(g.params, dtype.itemsize)), gb(MAX_BYTES), allow_large)  # fmt: skip
+
+
+def check_tune(job, allow_large=False):
+    """A tuning job, from its keys alone (before any variant is drawn): the variants of
+    each set and the variant-steps of the optimisation."""
+    from ._config import read_toml
+
+    n_scn = len(job.scenarios)
+    n_ctrl = 1 + len(job.compare)
+    for name, spec, factor in (("train", job.train, 1), ("heldout", job.heldout, n_ctrl)):
+        check(job.source, f"{name}.variants", "variants per set",
+              spec.variants * n_scn * factor, MAX_VARIANTS, allow_large)  # fmt: skip
+    steps = 0.0
+    for scn in job.scenarios:
+        sim = read_toml(scn.config).get("sim", {})
+        sim = {**sim, **{k[4:]: v for k, v in scn.overrides.items() if k.startswith("sim.")}}
+        hz, sub = sim.get("current_loop_hz", 20000.0), sim.get("substeps", 1)
+        if not all(isinstance(x, (int, float)) and x > 0 for x in (hz, sub)):
+            continue  # the loader reports it
+        steps += job.train.variants * job.train.horizon * hz * sub
+    steps *= max(job.optimizer.steps, 1)
+    check(job.source, "train.variants", "variant-steps of training", steps, MAX_VARIANT_STEPS,
+          allow_large)  # fmt: skip
