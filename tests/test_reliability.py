@@ -333,3 +333,17 @@ def test_diverging_simulate_writes_figures_and_no_stale_ones(tmp_path, capsys):
     assert m["diverged"] == 1 and m["settling_time_s"] is None
     assert not (out / "dhat_yaw_smc.png").exists()
     assert (out / "rate_pitch.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# -- defect 12: log = false bounds ------------------------------------------------------
+
+
+@pytest.mark.parametrize("lower", [0.0, -5.0])
+def test_linear_bounds_keep_gains_the_loader_accepts(tmp_path, lower):
+    from tuning import load_job, tune
+
+    gains = {"k1": {"lower": lower, "upper": 2000.0, "init": 10.0, "log": False}}
+    job = load_job(write_job(tmp_path / "job.toml", gains=gains))
+    with pytest.raises(jaxlos.ConfigError, match=r"gains\.k1\.lower.*> 0"):
+        tune(job, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()

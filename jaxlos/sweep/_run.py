@@ -267,6 +267,7 @@ def _resume_plan(out: Path, spec: SweepSpec, variants):
                 f"an output folder made by 'jaxlos sweep'; {out} has no sweep.json",
             )
         return None
+
     def damaged(e):
         return ConfigError(
             path, "<file>", f"the sweep.json that 'jaxlos sweep' writes ({type(e).__name__}: "
