@@ -34,7 +34,7 @@ OBJECTIVE_METRICS = tuple(m for m in METRICS if m != "diverged")
 @dataclass(frozen=True)
 class GainSpec:
     """One tuned gain: ``group`` is ``"gains"`` (rate controller) or ``"current_gains"``
-    (STW current loop) of the tuned axis."""
+    (STW current loop) of ``axis`` (``None``: the job's ``tune.axis``)."""
 
     group: str
     name: str
@@ -42,10 +42,14 @@ class GainSpec:
     lower: float
     upper: float
     log: bool = True
+    axis: str | None = None  # given in the key ("yaw.k1"), else the job's axis
 
     @property
     def key(self) -> str:
-        return self.name if self.group == "gains" else f"current.{self.name}"
+        if self.axis is None:
+            return self.name if self.group == "gains" else f"current.{self.name}"
+        return f"{self.axis}.{self.name}" if self.group == "gains" else (
+            f"{self.axis}.current_gains.{self.name}")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,9 @@ class Gradient:
     memory_budget_mb: float
     robust: bool  # forward mode: clip each variant's share of the gradient, drop NaN ones
     clip_factor: float  # ... at this multiple of the median share
-    estimator: str = "auto"  # "auto": zeroth-order where the start check fails; "first"
+    estimator: str = (
+        "auto"  # "auto": zeroth-order where the check finds the gradient uninformative; "first"
+    )
 
 
 @dataclass(frozen=True)
@@ -142,6 +148,22 @@ class Scenario:
 
 
 @dataclass(frozen=True)
+class Stress:
+    """A stress scenario: evaluated in the report on the exact model, never trained on.
+    ``gains_on``: the axes that run the tuned controller with the tuned gains; an axis the
+    job tunes no gain of gets those tuned on ``tune.axis`` (same names, same values)."""
+
+    name: str
+    config: Path
+    overrides: dict
+    draws: dict  # key -> jaxlos.Draw
+    set: SetSpec
+    gains_on: tuple
+    weight: float = 1.0  # (the report sums stress scenarios unweighted)
+    window: int = 0  # (never differentiated)
+
+
+@dataclass(frozen=True)
 class Job:
     name: str
     description: str
@@ -162,10 +184,16 @@ class Job:
     compare: tuple  # controllers evaluated at Table I gains in the report
     scenarios: tuple  # of Scenario
     hash: str
+    stress: tuple = ()  # of Stress
 
     @property
     def gain_names(self) -> tuple:
         return tuple(g.key for g in self.gains)
+
+    @property
+    def tuned_axes(self) -> tuple:
+        """The axes whose gains are tuned (``tune.axis`` first): each runs the controller."""
+        return tuple(dict.fromkeys((self.axis, *(g.axis or self.axis for g in self.gains))))
 
 
 def load_job(path=None) -> Job:
@@ -200,7 +228,7 @@ def parse_job(table: dict, source) -> Job:
     t.done()
     _check_dtype(t, "dtype", dtype)
 
-    gains = _gains(root, controller)
+    gains = _gains(root, controller, axis)
     objective = _objective(root, controller)
     smoothing = _smoothing(root)
     optimizer = _optimizer(root)
@@ -214,15 +242,17 @@ def parse_job(table: dict, source) -> Job:
         heldout_dtype = "float64" if jax.config.jax_enable_x64 else "float32"
     _check_dtype(h, "dtype", heldout_dtype)
     scenarios = _scenarios(root, source, heldout.widen, gradient.window)
+    tuned_axes = tuple(dict.fromkeys((axis, *(g.axis or axis for g in gains))))
+    stress = _stresses(root, source, heldout, tuned_axes)
     root.done()
 
-    digest = _job_hash(table, scenarios)
+    digest = _job_hash(table, (*scenarios, *stress))
     return Job(
         name=name, description=str(description), source=source, axis=axis,
         controller=controller, dtype=dtype, method=method, gains=gains, objective=objective,
         smoothing=smoothing, optimizer=optimizer, gradient=gradient, cmaes=cmaes, train=train,
         heldout=heldout, heldout_dtype=heldout_dtype, compare=tuple(compare),
-        scenarios=scenarios, hash=digest,
+        scenarios=scenarios, hash=digest, stress=stress,
     )  # fmt: skip
 
 
@@ -231,25 +261,63 @@ def _check_dtype(r: _Reader, key, dtype):
         raise r.error(key, "float32 here (float64 needs JAX_ENABLE_X64=1)", dtype)
 
 
-def _gains(root: _Reader, controller) -> tuple:
+AXES = ("pitch", "yaw")
+
+
+def _gains(root: _Reader, controller, axis) -> tuple:
+    """``[gains]`` and ``[current_gains]``: gains of the tuned axis by bare name (``k1``,
+    ``[current_gains] k1``), or of either axis by a key naming it (``"yaw.k1"``,
+    ``"pitch.current_gains.k1"``, or the nested tables ``[gains.yaw]``,
+    ``[gains.yaw.current_gains]``). Every axis named runs ``controller``."""
     defaults = CONTROLLERS[controller].defaults
-    out = []
-    for group, known, label in (
-        ("gains", defaults, f"a gain of {controller}"),
-        ("current_gains", stw.DEFAULTS, "an STW current-loop gain"),
-    ):
-        g = root.sub(group)
-        for name in g.table:
-            if name not in known:
-                raise g.error(name, f"{label}: " + ", ".join(known), name)
-            out.append(_gain(g.sub(name), group, name, known[name]))
-        g.done()
+    labels = {"gains": f"a gain of {controller}", "current_gains": "an STW current-loop gain"}
+    known = {"gains": defaults, "current_gains": stw.DEFAULTS}
+    expected_key = (f"a gain of {controller} (" + ", ".join(defaults) + "), or one of an axis: "
+                    '"pitch.k1", "yaw.current_gains.k1"')  # fmt: skip
+    out, seen = [], {}
+
+    def add(r: _Reader, key, group, name, gain_axis):
+        if name not in known[group]:
+            raise r.error(key, f"{labels[group]}: " + ", ".join(known[group]), key)
+        where = (gain_axis or axis, group, name)
+        if where in seen:
+            raise r.error(key, f"each gain once (this one is also {seen[where]})", key)
+        seen[where] = r.key(key)
+        out.append(_gain(r.sub(key), group, name, known[group][name], gain_axis))
+
+    g = root.sub("gains")
+    for key, value in g.table.items():
+        parts = key.split(".")
+        if key in defaults:
+            add(g, key, "gains", key, None)
+        elif key in AXES and isinstance(value, dict):  # [gains.yaw]
+            a = g.sub(key)
+            for name, sub in a.table.items():
+                if name == "current_gains" and isinstance(sub, dict):
+                    c = a.sub(name)
+                    for cname in c.table:
+                        add(c, cname, "current_gains", cname, key)
+                    c.done()
+                else:
+                    add(a, name, "gains", name, key)
+            a.done()
+        elif parts[0] in AXES and len(parts) == 2:
+            add(g, key, "gains", parts[1], parts[0])
+        elif parts[0] in AXES and len(parts) == 3 and parts[1] == "current_gains":
+            add(g, key, "current_gains", parts[2], parts[0])
+        else:
+            raise g.error(key, expected_key, key)
+    g.done()
+    c = root.sub("current_gains")
+    for name in c.table:
+        add(c, name, "current_gains", name, None)
+    c.done()
     if not out:
         raise root.error("gains", "at least one tuned gain, e.g. k1 = { lower = 5, upper = 500 }")
     return tuple(out)
 
 
-def _gain(r: _Reader, group, name, default) -> GainSpec:
+def _gain(r: _Reader, group, name, default, axis=None) -> GainSpec:
     log = r.boolean("log", True)
     lower = float(r.number("lower"))
     upper = float(r.number("upper"))
@@ -261,7 +329,7 @@ def _gain(r: _Reader, group, name, default) -> GainSpec:
     if not lower <= init <= upper:
         raise r.error("init", f"an initial value within the bounds [{lower:g}, {upper:g}]", init)
     r.done()
-    return GainSpec(group, name, init, lower, upper, log)
+    return GainSpec(group, name, init, lower, upper, log, axis)
 
 
 def _objective(root: _Reader, controller) -> Objective:
@@ -364,7 +432,7 @@ def _gradient(root: _Reader) -> Gradient:
         memory_budget_mb=float(g.number("memory_budget_mb", 2048, positive=True)),
         robust=g.boolean("robust", True),
         clip_factor=float(g.number("clip_factor", 3.0, positive=True)),
-        estimator=g.string("estimator", "auto", ("auto", "first")),
+        estimator=g.string("estimator", "auto", ("auto", "first", "zeroth")),
     )
     g.done()
     return out
@@ -450,6 +518,61 @@ def _scenarios(root: _Reader, source: Path, widen: float, window: int) -> tuple:
         r.done()
         heldout = {k: d.widened(widen) for k, d in train.items()} | held
         out.append(Scenario(name, path, weight, overrides, train, heldout, win))
+    return tuple(out)
+
+
+def _stresses(root: _Reader, source: Path, heldout: SetSpec, tuned_axes: tuple) -> tuple:
+    """``[[stress]]``: ``config``, ``name``, ``overrides`` and draws (``[stress.draws]``) as
+    a scenario has them; its own ``variants`` (16), ``seed``, ``horizon`` and
+    ``steady_start`` (the held-out set's), and ``gains_on`` (default: the tuned axes)."""
+    items = root.raw("stress", [])
+    if not isinstance(items, list):
+        raise root.error("stress", "a list of [[stress]] tables", items)
+    out, names = [], set()
+    for i, item in enumerate(items):
+        r = _Reader(source, item, f"stress.{i}.")
+        config = r.raw("config")
+        if not isinstance(config, str):
+            raise r.error("config", "a scenario TOML path (relative to the job or configs/)")
+        path = resolve_config(source, config)
+        if path is None:
+            raise r.error("config", "an existing scenario TOML file", config)
+        name = r.raw("name", Path(config).stem)
+        if not isinstance(name, str) or name in names:
+            raise r.error("name", "a name not used by another stress scenario", name)
+        names.add(name)
+        overrides = r.raw("overrides", {})
+        if not isinstance(overrides, dict):
+            raise r.error("overrides", "a table of dotted keys", overrides)
+        for old in ("train", "heldout"):
+            if r.has(old):
+                raise r.error(
+                    old, "no training or held-out draws in a stress scenario (it is never "
+                    "trained on): one [stress.draws] table", r.table[old],
+                )  # fmt: skip
+        horizon = float(r.number("horizon", heldout.horizon, positive=True))
+        default_steady = heldout.steady_start if heldout.steady_start < horizon else 0.4 * horizon
+        steady = float(r.number("steady_start", default_steady, nonnegative=True))
+        if steady >= horizon:
+            raise r.error("steady_start", f"a time before the horizon ({horizon:g} s)", steady)
+        spec = SetSpec(
+            seed=int(r.number("seed", heldout.seed, nonnegative=True, integer=True)),
+            variants=int(r.number("variants", 16, positive=True, integer=True)),
+            horizon=horizon, steady_start=steady, resample_seeds=False, widen=1.0,
+        )  # fmt: skip
+        gains_on = r.raw("gains_on", list(tuned_axes))
+        if not (
+            isinstance(gains_on, list)
+            and gains_on
+            and set(gains_on) <= set(AXES)
+            and len(set(gains_on)) == len(gains_on)
+            and set(tuned_axes) <= set(gains_on)
+        ):
+            raise r.error("gains_on", "a list of axes (\"pitch\", \"yaw\") holding every tuned "
+                          f"axis {list(tuned_axes)}", gains_on)  # fmt: skip
+        draws = _draws(r.sub("draws"))
+        r.done()
+        out.append(Stress(name, path, overrides, draws, spec, tuple(gains_on)))
     return tuple(out)
 
 

@@ -1,7 +1,7 @@
 """A tuning problem: the validated job with its training and held-out sets built (numpy
 and jaxlos' loader only: every bad input is reported here, before anything compiles)."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 
@@ -21,6 +21,8 @@ class Problem:
     train: object  # VariantSet
     heldout: dict  # controller -> VariantSet (exact-model evaluation)
     dtype: object
+    stress: dict = field(default_factory=dict)  # controller -> VariantSet (never trained on)
+    stress_axes: tuple = ()  # per stress group: the axes its objective sums over
 
     def evaluator(self, which: str = "train", controller: str | None = None) -> Evaluator:
         vset = self.train if which == "train" else self.heldout[controller or self.job.controller]
@@ -39,6 +41,14 @@ def prepare(job) -> Problem:
         c: _scenarios.build(job, "heldout", heldout_draws, controller=c, dtype=held_dtype)
         for c in (job.controller, *job.compare)
     }
+    stress, stress_axes = {}, ()
+    if job.stress:
+        stress_draws = _scenarios.draw(job, "stress")
+        stress = {
+            c: _scenarios.build(job, "stress", stress_draws, controller=c, dtype=held_dtype)
+            for c in (job.controller, *job.compare)
+        }
+        stress_axes = tuple(_stress_axes(job, g) for g in stress[job.controller].groups)
     axes = None
     for group in train.groups:
         params = group.params
@@ -47,6 +57,13 @@ def prepare(job) -> Problem:
                 job.source, "tune.axis", f"an axis every scenario simulates {params.axes}",
                 job.axis,
             )  # fmt: skip
+        for spec in job.gains:
+            if spec.axis is not None and spec.axis not in params.axes:
+                raise ConfigError(
+                    job.source, f"gains.{spec.key}",
+                    f"a gain of an axis every scenario simulates {params.axes} (scenario "
+                    f"'{group.scenarios[0]}' runs mode '{params.sim.mode}')", spec.key,
+                )  # fmt: skip
         group_axes = objective_axes(job, params)
         if axes is not None and group_axes != axes:
             raise ConfigError(
@@ -56,5 +73,34 @@ def prepare(job) -> Problem:
             )  # fmt: skip
         axes = group_axes
     return Problem(
-        job, TunedGains(job.axis, job.gains), axes, train, heldout, getattr(jnp, job.dtype)
-    )
+        job, TunedGains(job.axis, job.gains), axes, train, heldout, getattr(jnp, job.dtype),
+        stress, stress_axes,
+    )  # fmt: skip
+
+
+def _stress_axes(job, group) -> tuple:
+    """A stress group's objective axes; its gains must go to axes it simulates."""
+    i = [st.name for st in job.stress].index(group.scenarios[0])
+    simulated = group.params.axes
+    mode = group.params.sim.mode
+    for axis in job.tuned_axes:
+        if axis not in simulated:
+            raise ConfigError(
+                job.source, f"stress.{i}.config",
+                f"a scenario that simulates every tuned axis {list(job.tuned_axes)} "
+                f"(mode '{mode}' simulates {list(simulated)})", axis,
+            )  # fmt: skip
+    for axis in group.gains_on:
+        if axis not in simulated:
+            raise ConfigError(
+                job.source, f"stress.{i}.gains_on",
+                f"axes that mode '{mode}' simulates {list(simulated)}", group.gains_on,
+            )  # fmt: skip
+    axes = job.objective.axes or simulated
+    for axis in axes:
+        if axis not in simulated:
+            raise ConfigError(
+                job.source, "objective.axes",
+                f"axes every stress scenario simulates (stress.{i}: {list(simulated)})", axis,
+            )  # fmt: skip
+    return tuple(axes)

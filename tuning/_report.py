@@ -26,6 +26,7 @@ from ._aggregate import aggregate, cvar
 from ._grad import exact
 
 INITIAL, TUNED = "initial", "tuned"
+STRESS = "stress"  # key of the stress scenarios' runs beside the held-out labels
 
 
 def exact_params(params, tuned=None, theta=None):
@@ -45,7 +46,8 @@ def simulate_set(vset, tuned=None, theta=None, traces=False):
     out = []
     for group in vset.groups:
         every = _trace_every(group.params.sim.n_rate) if traces else None
-        res = simulate_batch(exact_params(group.params, tuned, theta), trace_every=every)
+        gains = tuned.mirrored(group.gains_on) if tuned is not None and group.gains_on else tuned
+        res = simulate_batch(exact_params(group.params, gains, theta), trace_every=every)
         metrics = jax.tree_util.tree_map(np.asarray, res.metrics)
         traces = None if every is None else jax.tree_util.tree_map(np.asarray, res.traces)
         out.append((metrics, traces))
@@ -60,13 +62,21 @@ def _trace_every(n_rate: int, points: int = 2000) -> int:
 
 
 def evaluate(job, problem, theta) -> dict:
-    """Every held-out run of the report: ``label -> [(metrics, traces) per group]``."""
-    sets = problem.heldout
+    """Every run of the report on the exact model: ``label -> [(metrics, traces) per
+    group]`` on the held-out set, and under `STRESS` the same (no traces) on the stress
+    scenarios (empty when the job has none)."""
+    runs = _runs(job, problem, problem.heldout, theta, traces=True)
+    runs[STRESS] = (
+        _runs(job, problem, problem.stress, theta, traces=False) if problem.stress else {}
+    )
+    return runs
+
+
+def _runs(job, problem, sets, theta, traces) -> dict:
+    tuned = problem.tuned
     runs = {
-        INITIAL: simulate_set(
-            sets[job.controller], problem.tuned, problem.tuned.init_theta(), True
-        ),
-        TUNED: simulate_set(sets[job.controller], problem.tuned, theta, True),
+        INITIAL: simulate_set(sets[job.controller], tuned, tuned.init_theta(), traces),
+        TUNED: simulate_set(sets[job.controller], tuned, theta, traces),
     }
     for c in job.compare:
         runs[c] = simulate_set(sets[c])
@@ -74,14 +84,30 @@ def evaluate(job, problem, theta) -> dict:
 
 
 def summarize(job, problem, runs) -> dict:
-    """Per scenario and label: each metric's mean, CVaR and worst; the objective."""
+    """Per held-out scenario and label: each metric's mean, CVaR and worst; the objective."""
     vset = problem.heldout[job.controller]
-    axes, terms = problem.axes, job.objective.terms
+    held = {k: v for k, v in runs.items() if k != STRESS}
+    return summarize_set(job, vset, [problem.axes] * len(vset.groups), held)
+
+
+def summarize_stress(job, problem, runs) -> dict | None:
+    """`summarize` of the stress scenarios (``None`` without any)."""
+    if not problem.stress or not runs.get(STRESS):
+        return None
+    vset = problem.stress[job.controller]
+    return summarize_set(job, vset, problem.stress_axes, runs[STRESS])
+
+
+def summarize_set(job, vset, axes_of, runs) -> dict:
+    """Per scenario and label of one set: each metric's mean, CVaR and worst; the
+    objective over the axes ``axes_of[group]``, each term scaled by the initial gains'
+    mean on the scenario (as in training)."""
+    terms = job.objective.terms
     level = job.objective.cvar_level
-    # scales: the initial gains' held-out means, per scenario (as in training)
     scales = {}
     for gi, group in enumerate(vset.groups):
         m = runs[INITIAL][gi][0]
+        axes = axes_of[gi]
         for name, (a, b) in zip(group.scenarios, group.slices):
             s = np.ones((len(axes), len(terms)))
             for i, axis in enumerate(axes):
@@ -92,7 +118,7 @@ def summarize(job, problem, runs) -> dict:
     scenarios, objective = {}, {}
     for label, per_group in runs.items():
         total = 0.0
-        for group, (metrics, _) in zip(vset.groups, per_group):
+        for group, axes, (metrics, _) in zip(vset.groups, axes_of, per_group):
             for name, (a, b), w in zip(group.scenarios, group.slices, group.weights):
                 stats = {}
                 for axis in metrics:
@@ -172,18 +198,20 @@ def tuned_configs(job, problem, theta, out: Path) -> list:
         table = copy.deepcopy(read_toml(scn.config))
         for key, value in scn.overrides.items():
             _scenarios.set_path(table, key, copy.deepcopy(value), str(job.source))
-        axis = table.setdefault(job.axis, {})
-        if axis.get("controller", job.controller) != job.controller:
-            axis.pop("gains", None)
-        axis["controller"] = job.controller
-        gains = dict(CONTROLLERS[job.controller].defaults, **axis.get("gains", {}))
-        current = dict(axis.get("current_gains", {}))
-        for spec in problem.tuned.specs:
-            target = gains if spec.group == "gains" else current
-            target[spec.name] = values[spec.key]
-        axis["gains"] = gains
-        if current:
-            axis["current_gains"] = current
+        for axis_name in job.tuned_axes:
+            axis = table.setdefault(axis_name, {})
+            if axis.get("controller", job.controller) != job.controller:
+                axis.pop("gains", None)
+            axis["controller"] = job.controller
+            gains = dict(CONTROLLERS[job.controller].defaults, **axis.get("gains", {}))
+            current = dict(axis.get("current_gains", {}))
+            for spec in problem.tuned.specs:
+                if problem.tuned.axis_of(spec) == axis_name:
+                    target = gains if spec.group == "gains" else current
+                    target[spec.name] = values[spec.key]
+            axis["gains"] = gains
+            if current:
+                axis["current_gains"] = current
         table["name"] = f"{table.get('name', scn.name)}_tuned"
         note = f"Gains tuned by `jaxlos tune` (job '{job.name}', {job.source.name})."
         table["description"] = (str(table.get("description", "")).rstrip() + "\n" + note).strip()
@@ -196,6 +224,7 @@ def tuned_configs(job, problem, theta, out: Path) -> list:
 def write_report(job, problem, result, runs, out: Path, extra: dict | None = None) -> dict:
     """report.json, report.md, rate-response and convergence plots; returns the summary."""
     summary = summarize(job, problem, runs)
+    stress = summarize_stress(job, problem, runs)
     verdict = verdicts(job, summary)
     tuned = problem.tuned
     gains = {
@@ -231,6 +260,15 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
                     "horizon_s": job.heldout.horizon, **summary},
         "verdicts": verdict, "cost": cost, **(extra or {}),
     }  # fmt: skip
+    if stress is not None:
+        report["stress"] = {
+            "model": "exact (eps = 0), jaxlos.simulate_batch; never trained on",
+            "dtype": job.heldout_dtype,
+            "settings": {st.name: {"config": st.config.name, "variants": st.set.variants,
+                                   "horizon_s": st.set.horizon, "seed": st.set.seed,
+                                   "gains_on": list(st.gains_on)} for st in job.stress},
+            **stress,
+        }  # fmt: skip
     write_json(out / "report.json", report)
     atomic_write(out / "report.md", _markdown(job, report))
     _plots.convergence(result, out / "convergence.png")
@@ -289,6 +327,7 @@ def _markdown(job, report) -> str:
             cells = [_triple(s[lb].get(metric)) for lb in labels]
             lines.append(f"| {metric} | {unit} | " + " | ".join(cells) + " |")
         lines.append("")
+    lines += _stress_md(job, report.get("stress"))
     tr = c["train_objective_exact"]
     sc = c.get("screen")
     lines += [
@@ -306,6 +345,47 @@ def _markdown(job, report) -> str:
         "`jaxlos simulate`: `tuned_<scenario>.toml`.", "",
     ]  # fmt: skip
     return "\n".join(lines)
+
+
+def _stress_md(job, st) -> list:
+    """Stress scenarios: the objective (scaled by the initial gains' means there) and the
+    steady rate error of each label; a diverged variant is counted."""
+    if not st:
+        return []
+    labels = [INITIAL, TUNED, *job.compare]
+    lines = [
+        "## Stress scenarios (never trained on; exact model)", "",
+        f"Each stress scenario's objective, aggregate `{job.objective.aggregate}`, its terms "
+        "scaled by the initial gains' means there (initial = 1 per term weight).", "",
+        "| stress scenario | config | variants | horizon | gains on | " + " | ".join(labels)
+        + " |", "|---|---|---|---|---|" + "---|" * len(labels),
+    ]  # fmt: skip
+    for name, s in st["scenarios"].items():
+        cfg = st["settings"][name]
+        cells = [f"{s[lb]['objective']['aggregate']:.4g}" for lb in labels]
+        lines.append(f"| {name} | {cfg['config']} | {cfg['variants']} | {cfg['horizon_s']:g} s "
+                     f"| {', '.join(cfg['gains_on'])} | " + " | ".join(cells) + " |")  # fmt: skip
+    lines += ["", "Steady RMS rate error, deg/s (mean / CVaR / worst), and diverged variants:",
+              "", "| stress scenario | metric | " + " | ".join(labels) + " |",
+              "|---|---|" + "---|" * len(labels)]  # fmt: skip
+    for name, s in st["scenarios"].items():
+        for metric in s[INITIAL]:
+            base = metric.split(".")[-1]
+            if base not in ("rms_error_deg_s", "diverged"):
+                continue
+            if base == "diverged":
+                n = st["settings"][name]["variants"]
+                cells = [_diverged(s[lb].get(metric), n) for lb in labels]
+            else:
+                cells = [_triple(s[lb].get(metric)) for lb in labels]
+            lines.append(f"| {name} | {metric} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _diverged(s, n) -> str:
+    if s is None or not np.isfinite(s["mean"]):
+        return "-"
+    return f"{round(s['mean'] * n)} / {n}"
 
 
 def _json_checks(checks) -> list:

@@ -17,6 +17,8 @@ import numpy as np
 from jaxlos import ConfigError, Group, cast, group_by_structure, load_batch, merge, read_toml
 from jaxlos import set_key as set_path
 
+from ._job import Stress
+
 
 @dataclass(frozen=True)
 class ScenarioGroup(Group):
@@ -25,6 +27,7 @@ class ScenarioGroup(Group):
 
     weights: tuple = ()  # scenario weights of the objective
     window: int = 0  # truncated-sensitivity window of the group's scenarios
+    gains_on: tuple = ()  # stress sets: the axes that get the tuned gains
 
     @property
     def scenarios(self) -> tuple:
@@ -49,13 +52,23 @@ class VariantSet:
 
 def draw(job, which: str) -> dict:
     """``scenario -> {key: np.ndarray}``: the drawn values of one set (numpy only)."""
+    if which == "stress":  # each its own set; streams apart from the scenarios' ([seed, i])
+        return {
+            st.name: _sample(
+                st.draws, st.set.variants, np.random.default_rng([st.set.seed, 1000 + i])
+            )
+            for i, st in enumerate(job.stress)
+        }
     spec = getattr(job, which)
     out = {}
     for i, scn in enumerate(job.scenarios):
         rng = np.random.default_rng([spec.seed, i])
-        ranges = getattr(scn, which)
-        out[scn.name] = {key: ranges[key].sample(spec.variants, rng) for key in sorted(ranges)}
+        out[scn.name] = _sample(getattr(scn, which), spec.variants, rng)
     return out
+
+
+def _sample(ranges: dict, n: int, rng) -> dict:
+    return {key: ranges[key].sample(n, rng) for key in sorted(ranges)}
 
 
 def check_heldout_differs(job, train: dict, heldout: dict):
@@ -78,23 +91,40 @@ def check_heldout_differs(job, train: dict, heldout: dict):
                 )
 
 
+def members(job, which: str) -> tuple:
+    """The scenarios of a set: the job's, or its stress scenarios (``which = "stress"``)."""
+    return job.stress if which == "stress" else job.scenarios
+
+
+def set_spec(job, scn, which: str):
+    """Seed, variants, horizon of ``scn`` in a set (a stress scenario has its own)."""
+    return scn.set if which == "stress" else getattr(job, which)
+
+
+def controlled_axes(job, scn, which: str) -> tuple:
+    """The axes that run the tuned controller (or, compared, the other one)."""
+    return scn.gains_on if which == "stress" else job.tuned_axes
+
+
 def scenario_table(job, scn, which: str, controller: str) -> dict:
     """The raw table of one scenario in one set (the drawn keys not yet set)."""
-    spec = getattr(job, which)
+    spec = set_spec(job, scn, which)
     source = _source(job, scn)
     table = copy.deepcopy(read_toml(scn.config))
     for key, value in scn.overrides.items():
         set_path(table, key, copy.deepcopy(value), source)
+    axes = controlled_axes(job, scn, which)
     table = merge(
         table,
         {
             "sim.horizon": spec.horizon,
             "metrics.steady_start": spec.steady_start,
-            f"{job.axis}.controller": controller,
+            **{f"{axis}.controller": controller for axis in axes},
         },
     )
     if controller != job.controller:  # compared controllers run their Table I gains
-        table[job.axis].pop("gains", None)
+        for axis in axes:
+            table[axis].pop("gains", None)
     return table
 
 
@@ -103,26 +133,30 @@ def build(job, which: str, draws: dict, controller: str | None = None, dtype=Non
     controller = controller or job.controller
     dtype = dtype or getattr(jnp, job.dtype)
     batches, scenarios = [], {}
-    for scn in job.scenarios:
+    for scn in members(job, which):
         table = scenario_table(job, scn, which, controller)
-        n = getattr(job, which).variants
+        n = set_spec(job, scn, which).variants
         params = load_batch(table, draws[scn.name], source=_source(job, scn), size=n)
         batches.append((scn.name, params))
         scenarios[scn.name] = scn
     groups = []
-    for g in group_by_structure(batches, extra=lambda name: scenarios[name].window):
-        members = [scenarios[name] for name in g.members]
+    # a group shares its window (compiled in) and, in a stress set, the axes the gains go to
+    extra = lambda name: (scenarios[name].window, getattr(scenarios[name], "gains_on", ()))  # noqa: E731
+    for g in group_by_structure(batches, extra=extra):
+        group_members = [scenarios[name] for name in g.members]
         params = cast(jax.tree_util.tree_map(jnp.asarray, g.params), dtype)
         groups.append(ScenarioGroup(
             params=params, members=g.members, slices=g.slices, steps=g.steps,
-            weights=tuple(s.weight for s in members),
-            window=members[0].window,
+            weights=tuple(s.weight for s in group_members),
+            window=group_members[0].window,
+            gains_on=getattr(group_members[0], "gains_on", ()),
         ))  # fmt: skip
     return VariantSet(which, controller, tuple(groups), draws)
 
 
 def _source(job, scn) -> str:
-    return f"{job.source} (scenario '{scn.name}': {scn.config.name})"
+    kind = "stress scenario" if isinstance(scn, Stress) else "scenario"
+    return f"{job.source} ({kind} '{scn.name}': {scn.config.name})"
 
 
 def with_seeds(group: ScenarioGroup, seeds) -> ScenarioGroup:
