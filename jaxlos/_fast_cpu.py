@@ -70,7 +70,8 @@ def backend_started() -> bool:
 def use_fast_cpu() -> str:
     """Give this process the XLA settings the ``jaxlos`` command runs with (see
     `fast_xla_flags`), merged into any ``XLA_FLAGS`` it has. Call it before the first
-    JAX computation; it is process-wide and changes nothing on a GPU.
+    JAX computation; it is process-wide, and the options are the CPU backend's (a GPU
+    ignores them).
 
     Returns:
         the new ``XLA_FLAGS``, or ``""`` where nothing changed: the settings were there
