@@ -60,7 +60,7 @@ def single_run(controller, values):
     o = dict(BASE, **{"pitch.controller": controller, "yaw.controller": controller}, **values)
     params = jaxlos.cast(jaxlos.load_config(CASE2, o), jnp.zeros(()).dtype)
     m = jaxlos.simulate(params).metrics["pitch"]
-    return {k: float(m[k]) for k in jaxlos.METRICS}  # the table's (no site RMS values)
+    return {k: float(m[k]) for k in jaxlos.METRICS if k in m}  # the table's (no site RMS)
 
 
 @pytest.fixture(scope="session")
