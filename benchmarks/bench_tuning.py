@@ -1,21 +1,20 @@
-"""Gain-tuning benchmark: the default job by gradient descent and by CMA-ES.
+"""Gain-tuning benchmark: which tuner does best on a job at equal wall-clock.
 
     python benchmarks/bench_tuning.py [--job configs/tune_default.toml] [--out runs/bench_tuning]
-                                      [--skip-memory]
+        [--methods grad,grad_x4,zeroth,cmaes] [--seeds 0,2,3] [--skip-memory]
 
-Measures, on the job's held-out set and the exact model (eps = 0):
-- the held-out objective of the tuned gains against Table I's (target: >= 50% lower) and
-  whether tuned SOSMC+FTDO keeps its lead over PID, SMC and FTC at Table I gains;
-- tuning wall-clock (target <= 5 min on 2 cores): optimisation, compile apart, report;
-- time-to-quality: the held-out objective of each method's result as the run goes
-  (its best-so-far gains by the exact training objective, scored afterwards in one
-  batched call), and the time the gradient method needs to reach CMA-ES's final held-out
-  cost as a fraction of CMA-ES's wall-clock (target <= 1/3), compile time excluded;
-- peak memory of one forward-mode gradient step at 0.5 s and 2 s training horizons
-  (XLA's compiled footprint and the process' peak RSS, each in a fresh process), with
-  checkpointed reverse mode alongside.
-Writes results.json and results.md under --out. On a machine shared with other work the
-timings are pessimistic; say so when quoting them.
+Each method runs the job on each training seed (seed-major, alternating methods), with
+the jaxlos command's XLA settings, and is scored on the job's one held-out set on the
+exact model. Printed: methods x seeds x (held-out, held-out had the run stopped at the
+shortest method's mean optimisation wall-clock, optimisation wall-clock, compile, whole
+job, variant-steps), the means, and the method with the lowest mean held-out at equal
+wall-clock. A result's held-out cost over time is the held-out objective of its
+best-so-far gains by the exact training objective (scored afterwards, in one batched
+call). Methods: ``grad`` (the job as shipped), ``grad_xK`` (K Adam chains side by side
+from the screen's best), ``grad_full`` (full-horizon tangents), ``zeroth`` (zeroth-order
+estimates of the exact objective, same Adam), ``cmaes``. Also the peak memory of one
+gradient step (``--skip-memory`` leaves it out). Writes results.json and results.md under
+--out. Wall-clock is what the comparison is about: run it on an otherwise idle machine.
 """
 
 import argparse
@@ -63,40 +62,68 @@ def first_time_below(curve, level):
     return None
 
 
-def run_methods(job_path, out):
+def _variant(job, name):
+    """The job as method ``name`` runs it: ``(job, tune method)``."""
+    o, g = job.optimizer, job.gradient
+    if name == "cmaes":
+        return job, "cmaes"
+    if name == "grad":
+        return job, "grad"
+    if name.startswith("grad_x"):  # several Adam chains side by side
+        return replace(job, optimizer=replace(o, starts=int(name[6:]))), "grad"
+    if name == "grad_full":  # full-horizon tangents instead of truncated windows
+        return replace(job, gradient=replace(g, window=0)), "grad"
+    if name == "zeroth":  # zeroth-order estimates of the exact objective, same Adam
+        return replace(job, gradient=replace(g, estimator="zeroth")), "grad"
+    raise SystemExit(f"--methods: unknown method {name!r}")
+
+
+def at_time(curve, t):
+    """The held-out objective of a run's selected result had it stopped at ``t``."""
+    held = [h for s, h in curve if s <= t * (1 + 1e-9)]
+    return held[-1] if held else float("nan")
+
+
+def run_methods(job_path, out, methods, seeds):
+    """Each method on each training seed (seed-major, so that the host's slow and fast
+    phases fall on every method), scored on the one held-out set."""
     import tuning
     from tuning._tune import tune
 
-    job = tuning.load_job(job_path)
-    runs = {}
-    for method in ("grad", "cmaes"):
-        t0 = time.perf_counter()
-        result, report = tune(job, out / method, method=method, overwrite=True, progress=False)
-        runs[method] = dict(result=result, report=report, wall=time.perf_counter() - t0)
-    problem = tuning.prepare(job)
-    summary = {}
-    for method, r in runs.items():
-        rep, res = r["report"], r["result"]
-        obj = rep["heldout"]["objective"]
-        summary[method] = dict(
-            heldout_initial=obj["initial"], heldout_tuned=obj["tuned"],
-            reduction=rep["verdicts"]["reduction"], keeps_lead=rep["verdicts"]["keeps_lead"],
-            others={c: obj[c] for c in job.compare}, gains=rep["gains"]["tuned"],
-            optimisation_s=res.elapsed_s, compile_s=res.compile_s,
-            tuning_s=rep["timing"]["tuning_s"], report_s=rep["timing"]["report_s"],
-            total_s=rep["timing"]["total_s"], variant_steps=res.variant_steps,
-            train_exact=[res.exact_initial, res.exact_final],
-            curve=heldout_curve(problem, res),
+    base = tuning.load_job(job_path)
+    runs = {m: [] for m in methods}
+    for seed in seeds:
+        for m in methods:
+            job, method = _variant(replace(base, train=replace(base.train, seed=seed)), m)
+            t0 = time.perf_counter()
+            result, report = tune(job, out / f"{m}_seed{seed}", method=method, overwrite=True,
+                                  progress=False)  # fmt: skip
+            problem = tuning.prepare(job)
+            obj = report["heldout"]["objective"]
+            runs[m].append(dict(
+                seed=seed, heldout_initial=obj["initial"], heldout_tuned=obj["tuned"],
+                keeps_lead=report["verdicts"]["keeps_lead"], optimisation_s=result.elapsed_s,
+                compile_s=result.compile_s, total_s=time.perf_counter() - t0,
+                variant_steps=result.variant_steps, curve=heldout_curve(problem, result),
+                estimator=getattr(result, "estimator", None),
+            ))  # fmt: skip
+            print(f"{m} seed {seed}: held-out {obj['initial']:.4g} -> {obj['tuned']:.4g}, "
+                  f"optimisation {result.elapsed_s:.1f} s, compile {result.compile_s:.1f} s, "
+                  f"whole job {time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
+    # Equal optimisation wall-clock: every run scored at the shortest mean budget.
+    budget = min(np.mean([r["optimisation_s"] for r in rs]) for rs in runs.values())
+    summary = {"methods": {}, "equal_wall_clock_s": float(budget), "seeds": list(seeds)}
+    for m, rs in runs.items():
+        at_budget = [at_time(r["curve"], budget) for r in rs]
+        summary["methods"][m] = dict(
+            runs=rs, mean_heldout=float(np.mean([r["heldout_tuned"] for r in rs])),
+            mean_heldout_at_budget=float(np.nanmean(at_budget)) if np.isfinite(
+                at_budget).any() else float("nan"), heldout_at_budget=at_budget,
+            mean_optimisation_s=float(np.mean([r["optimisation_s"] for r in rs])),
+            mean_total_s=float(np.mean([r["total_s"] for r in rs])),
         )  # fmt: skip
-    g, c = summary["grad"], summary["cmaes"]
-    reach = first_time_below(g["curve"], c["heldout_tuned"])
-    back = first_time_below(c["curve"], g["heldout_tuned"])
-    summary["comparison"] = dict(
-        grad_reaches_cmaes_final_s=reach,
-        ratio_to_cmaes_wall_clock=None if reach is None else reach / c["optimisation_s"],
-        cmaes_reaches_grad_final_s=back,
-        cmaes_ratio_to_grad_wall_clock=None if back is None else back / g["optimisation_s"],
-    )
+    best = min(summary["methods"], key=lambda m: summary["methods"][m]["mean_heldout_at_budget"])
+    summary["best_at_equal_wall_clock"] = best
     return summary
 
 
@@ -152,33 +179,28 @@ def memory_table():
 
 
 def markdown(s) -> str:
-    if "grad" not in s:
+    if "methods" not in s:
         return _memory_markdown(s)
-    g, c, cmp = s["grad"], s["cmaes"], s["comparison"]
+    first = next(iter(s["methods"].values()))["runs"][0]
     lines = [
-        "| | gradient (screen + forward mode) | CMA-ES (evosax) |", "|---|---|---|",
-        f"| held-out objective, Table I -> tuned | {g['heldout_initial']:.4g} -> "
-        f"{g['heldout_tuned']:.4g} ({100 * g['reduction']:.1f}% lower) | "
-        f"{c['heldout_initial']:.4g} -> {c['heldout_tuned']:.4g} "
-        f"({100 * c['reduction']:.1f}% lower) |",
-        f"| keeps its lead over {', '.join(g['others'])} | {g['keeps_lead']} | {c['keeps_lead']} |",
-        f"| optimisation wall-clock (compile apart) | {g['optimisation_s']:.1f} s | "
-        f"{c['optimisation_s']:.1f} s |",
-        f"| compile | {g['compile_s']:.1f} s | {c['compile_s']:.1f} s |",
-        f"| tuning incl. setup and compile / whole job with report | {g['tuning_s']:.1f} / "
-        f"{g['total_s']:.1f} s | {c['tuning_s']:.1f} / {c['total_s']:.1f} s |",
-        f"| variant-steps simulated | {g['variant_steps']:.3g} | {c['variant_steps']:.3g} |",
+        f"Held-out objective on the exact model (Table I: {first['heldout_initial']:.4g}); "
+        f"each method on training seeds {s['seeds']}; equal wall-clock: every run scored "
+        f"as if stopped at {s['equal_wall_clock_s']:.1f} s of optimisation (the shortest "
+        "method's mean).", "",
+        "| method | seed | held-out | at equal wall-clock | optimisation | compile | "
+        "whole job | variant-steps |", "|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
-    r = cmp["ratio_to_cmaes_wall_clock"]
-    lines += ["", "Gradient reaches CMA-ES's final held-out cost: "
-              + ("never in this run" if r is None else
-                 f"after {cmp['grad_reaches_cmaes_final_s']:.1f} s = {r:.2f} x CMA-ES's "
-                 "wall-clock")
-              + "; CMA-ES reaches the gradient's final held-out cost: "
-              + ("never" if cmp["cmaes_reaches_grad_final_s"] is None else
-                 f"after {cmp['cmaes_reaches_grad_final_s']:.1f} s = "
-                 f"{cmp['cmaes_ratio_to_grad_wall_clock']:.2f} x the gradient run's")
-              + "."]  # fmt: skip
+    for m, v in s["methods"].items():
+        for r, h in zip(v["runs"], v["heldout_at_budget"]):
+            lines.append(f"| {m} | {r['seed']} | {r['heldout_tuned']:.4g} | {h:.4g} | "
+                         f"{r['optimisation_s']:.1f} s | {r['compile_s']:.1f} s | "
+                         f"{r['total_s']:.1f} s | {r['variant_steps']:.3g} |")  # fmt: skip
+    lines += ["", "| method | mean held-out | mean at equal wall-clock | mean optimisation | "
+              "mean whole job |", "|---|---|---|---|---|"]  # fmt: skip
+    for m, v in s["methods"].items():
+        lines.append(f"| {m} | {v['mean_heldout']:.4g} | {v['mean_heldout_at_budget']:.4g} | "
+                     f"{v['mean_optimisation_s']:.1f} s | {v['mean_total_s']:.1f} s |")  # fmt: skip
+    lines += ["", f"Lowest mean held-out at equal wall-clock: **{s['best_at_equal_wall_clock']}**."]
     return "\n".join(lines) + "\n" + _memory_markdown(s)
 
 
@@ -201,10 +223,19 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--job", default=str(ROOT / "configs" / "tune_default.toml"))
     ap.add_argument("--out", default="runs/bench_tuning")
+    ap.add_argument(
+        "--methods",
+        default="grad,grad_x4,zeroth,cmaes",
+        help="comma-separated: grad, grad_xK (K chains), grad_full, zeroth, cmaes",
+    )
+    ap.add_argument("--seeds", default="0,2,3", help="training seeds (the held-out seed is 1)")
     ap.add_argument("--skip-memory", action="store_true")
     ap.add_argument("--only-memory", action="store_true")
     ap.add_argument("--probe-memory", nargs=2, metavar=("HORIZON", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    import jaxlos  # noqa: E402  (the command's XLA settings, before JAX starts)
+
+    jaxlos.use_fast_cpu()
     import jax
 
     jax.config.update("jax_enable_x64", True)  # as the jaxlos command: held-out in float64
@@ -217,7 +248,9 @@ def main(argv=None):
         previous = out / "results.json"
         summary = json.loads(previous.read_text()) if previous.exists() else {}
     else:
-        summary = run_methods(args.job, out)
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        seeds = [int(x) for x in args.seeds.split(",")]
+        summary = run_methods(args.job, out, methods, seeds)
     if not args.skip_memory:
         summary["memory"] = memory_table()
     (out / "results.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")

@@ -234,6 +234,7 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
             exact = ev.objective_of(ev.population_values(np.asarray(thetas), 0.0))
             exact = np.where(np.isfinite(exact), exact, np.inf)
             row["exact"] = float(exact.min())
+            lead = int(np.argmin(exact))  # the row's gains: this chain's, after any restart
             last = job.optimizer.select == "last"
             if last or exact.min() < state["best"]:
                 state["best"], state["best_step"] = float(exact.min()), k + 1
@@ -263,13 +264,15 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
         if on_step is not None:
             on_step(k + 1)
     bar.close()
-    if saved is None or not any(c.get("where") == "result" for c in state["checks"]):
-        if state["estimator"] == "first" and job.optimizer.steps:
-            _record_check(problem, ev, best_theta, job.smoothing.factor(steps - 1, steps),
-                          "result", state, check_chaos, pad=job.optimizer.screen)  # fmt: skip
-    return finish("grad", ev, clock, state, best_theta, theta0, exact0, compile_before,
-                  screen=state["screen"], restarts=state["restarts"], checks=state["checks"],
-                  estimator=state["estimator"])  # fmt: skip
+    result = finish("grad", ev, clock, state, best_theta, theta0, exact0, compile_before,
+                    screen=state["screen"], restarts=state["restarts"], checks=state["checks"],
+                    estimator=state["estimator"])  # fmt: skip
+    if state["estimator"] == "first" and steps:  # after the clock: not optimisation time
+        factor = job.smoothing.factor(steps - 1, steps)
+        _record_check(problem, ev, best_theta, factor, "result", state, check_chaos,
+                      pad=job.optimizer.screen)  # fmt: skip
+        result.checks = state["checks"]
+    return result
 
 
 ZEROTH_PAIRS = 6  # antithetic directions per zeroth-order estimate
@@ -293,12 +296,16 @@ def _choose_estimator(job, problem, ev, theta, state, check_chaos) -> str:
 
     factor = job.smoothing.factor(0, max(job.optimizer.steps, 1))
     pad = job.optimizer.screen
-    where = ["initial"] + (["screened"] if state["screen"] else [])
+    # The initial gains' check only informs (--check-gradient); the start's decides.
+    where = (["initial"] if check_chaos or not state["screen"] else []) + (
+        ["screened"] if state["screen"] else [])  # fmt: skip
     points = {"initial": problem.tuned.init_theta(), "screened": theta}
     checks = [_record_check(problem, ev, points[w], factor, w, state, check_chaos, pad)
               for w in where]  # fmt: skip
     start = checks[-1]
-    if start.informative or job.gradient.estimator == "first":
+    if job.gradient.estimator != "auto":
+        return job.gradient.estimator
+    if start.informative:
         return "first"
     warnings.warn(
         f"tune {job.name}: the gradient is uninformative at the start "
