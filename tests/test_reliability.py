@@ -340,10 +340,19 @@ def test_diverging_simulate_writes_figures_and_no_stale_ones(tmp_path, capsys):
 
 @pytest.mark.parametrize("lower", [0.0, -5.0])
 def test_linear_bounds_keep_gains_the_loader_accepts(tmp_path, lower):
-    from tuning import load_job, tune
+    from tuning import load_job
 
     gains = {"k1": {"lower": lower, "upper": 2000.0, "init": 10.0, "log": False}}
-    job = load_job(write_job(tmp_path / "job.toml", gains=gains))
     with pytest.raises(jaxlos.ConfigError, match=r"gains\.k1\.lower.*> 0"):
-        tune(job, tmp_path / "out", progress=False)
-    assert not (tmp_path / "out").exists()
+        load_job(write_job(tmp_path / "job.toml", gains=gains))
+
+
+def test_linear_bounds_may_reach_zero_where_the_controller_allows_it(tmp_path):
+    from tuning import load_job
+
+    job = {"tune": {"controller": "pid", "compare": []},
+           "gains": {"kd": {"lower": 0.0, "upper": 1.0, "init": 0.5, "log": False}}}
+    assert load_job(write_job(tmp_path / "job.toml", **job)).gains[0].lower == 0.0
+    job["gains"]["kd"]["lower"] = -0.1
+    with pytest.raises(jaxlos.ConfigError, match=r"gains\.kd\.lower.*>= 0"):
+        load_job(write_job(tmp_path / "job.toml", **job))

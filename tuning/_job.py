@@ -283,7 +283,8 @@ def _gains(root: _Reader, controller, axis) -> tuple:
         if where in seen:
             raise r.error(key, f"each gain once (this one is also {seen[where]})", key)
         seen[where] = r.key(key)
-        out.append(_gain(r.sub(key), group, name, known[group][name], gain_axis))
+        zero_ok = group == "gains" and name in CONTROLLERS[controller].may_be_zero
+        out.append(_gain(r.sub(key), group, name, known[group][name], gain_axis, zero_ok))
 
     g = root.sub("gains")
     for key, value in g.table.items():
@@ -317,7 +318,9 @@ def _gains(root: _Reader, controller, axis) -> tuple:
     return tuple(out)
 
 
-def _gain(r: _Reader, group, name, default, axis=None) -> GainSpec:
+def _gain(r: _Reader, group, name, default, axis=None, zero_ok=False) -> GainSpec:
+    """One gain's bounds. ``zero_ok``: the config loader accepts the gain at 0 (its
+    controller's ``may_be_zero``)."""
     log = r.boolean("log", True)
     lower = float(r.number("lower"))
     upper = float(r.number("upper"))
@@ -326,6 +329,14 @@ def _gain(r: _Reader, group, name, default, axis=None) -> GainSpec:
         raise r.error("lower", f"lower < upper (upper = {upper:g})", lower)
     if log and lower <= 0:
         raise r.error("lower", "a bound > 0 for a gain tuned in log space (or log = false)", lower)
+    # log = false: the box projection keeps the gain in [lower, upper], so lower must be
+    # a value the config loader accepts for it, else the tuner hands the simulator a gain
+    # the loader refuses.
+    if lower < 0 or (lower == 0 and not zero_ok):
+        raise r.error(
+            "lower", "a bound the config loader accepts for this gain ("
+            + (">= 0" if zero_ok else "> 0") + ")", lower,
+        )  # fmt: skip
     if not lower <= init <= upper:
         raise r.error("init", f"an initial value within the bounds [{lower:g}, {upper:g}]", init)
     r.done()

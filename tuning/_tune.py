@@ -3,7 +3,6 @@
 import time
 from pathlib import Path
 
-from jaxlos import ConfigError
 from jaxlos._io import claim_out_dir, write_json
 from jaxlos._sizes import check_tune
 
@@ -17,23 +16,6 @@ METHODS = {"grad": run_grad, "cmaes": run_cmaes}
 
 def default_out(job, method: str) -> Path:
     return Path("runs") / (job.name if method == "grad" else f"{job.name}_cmaes")
-
-
-def check_bounds(job):
-    """A gain tuned with ``log = false`` is kept in ``[lower, upper]`` by a box: its lower
-    bound must be one the config loader accepts for that gain (> 0, or >= 0 for the gains
-    its controller allows at zero), else the tuner would hand the simulator a gain the
-    loader refuses."""
-    from jaxlos.controllers import CONTROLLERS
-
-    for g in job.gains:
-        zero_ok = g.group == "gains" and g.name in CONTROLLERS[job.controller].may_be_zero
-        if g.lower < 0 or (g.lower == 0 and not zero_ok):
-            raise ConfigError(
-                job.source, f"{g.group}.{g.name}.lower",
-                "a bound the config loader accepts for this gain (" + (">= 0" if zero_ok
-                else "> 0") + ")", g.lower,
-            )  # fmt: skip
 
 
 def tune(job, out=None, method=None, resume=False, overwrite=False, progress=True,
@@ -51,7 +33,6 @@ def tune(job, out=None, method=None, resume=False, overwrite=False, progress=Tru
         raise ValueError("--resume and --overwrite exclude each other")
     out = Path(out) if out is not None else default_out(job, method)
     t0 = time.perf_counter()
-    check_bounds(job)
     check_tune(job, allow_large)  # before any variant is drawn
     problem = prepare(job)
     if resume:
