@@ -350,9 +350,42 @@ def test_linear_bounds_keep_gains_the_loader_accepts(tmp_path, lower):
 def test_linear_bounds_may_reach_zero_where_the_controller_allows_it(tmp_path):
     from tuning import load_job
 
-    job = {"tune": {"controller": "pid", "compare": []},
-           "gains": {"kd": {"lower": 0.0, "upper": 1.0, "init": 0.5, "log": False}}}
+    job = {
+        "tune": {"controller": "pid", "compare": []},
+        "gains": {"kd": {"lower": 0.0, "upper": 1.0, "init": 0.5, "log": False}},
+    }
     assert load_job(write_job(tmp_path / "job.toml", **job)).gains[0].lower == 0.0
     job["gains"]["kd"]["lower"] = -0.1
     with pytest.raises(jaxlos.ConfigError, match=r"gains\.kd\.lower.*>= 0"):
         load_job(write_job(tmp_path / "job.toml", **job))
+
+
+# -- defect 7: a tune job that diverges at the initial gains ----------------------------
+
+
+@pytest.mark.parametrize("method", ["grad", "cmaes"])
+def test_tune_diverging_at_the_start_is_refused_before_the_loop(tmp_path, capsys, method):
+    from _tuning_job import JOB
+
+    scenario = [dict(JOB["scenario"][0], train={"pitch.load_torque.sines.0.amp": [0.2, 0.5]})]
+    scenario[0]["overrides"] = {**scenario[0]["overrides"], "plant.inertia_scale": 1e-9}
+    job = write_job(tmp_path / "job.toml", scenario=scenario)
+    out = tmp_path / "out"
+    rc = cli.run(["tune", str(job), "--out", str(out), "--method", method, "--no-progress"])
+    err = _err(capsys)
+    assert rc == 2, err
+    assert "job.toml: key 'scenario.0'" in err and "3 of 3 diverge in 'case2'" in err, err
+    assert "plant.inertia_scale = 1e-09" in err, err
+    assert _io.entries(out) == []  # no step ran: no checkpoint, history or report
+
+
+def test_diverging_variants_named_by_the_draw_that_sets_them_apart():
+    from tuning._problem import _separating_draw
+
+    draws = {"a": np.array([1.0, 2.0, 3.0, 4.0]), "b": np.array([0.5, 0.1, 0.9, 0.2])}
+    assert _separating_draw(draws, np.array([False, True, False, True])) == (
+        "they are those with b <= 0.2")  # fmt: skip
+    assert _separating_draw(draws, np.array([False, False, True, True])) == (
+        "they are those with a >= 3")  # fmt: skip
+    assert _separating_draw(draws, np.array([True, False, False, True])) is None
+    assert _separating_draw(draws, np.array([True] * 4)) is None

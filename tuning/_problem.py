@@ -4,6 +4,7 @@ and jaxlos' loader only: every bad input is reported here, before anything compi
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxlos import ConfigError
 
@@ -76,6 +77,54 @@ def prepare(job) -> Problem:
         job, TunedGains(job.axis, job.gains), axes, train, heldout, getattr(jnp, job.dtype),
         stress, stress_axes,
     )  # fmt: skip
+
+
+def refuse_diverged_start(ev, values, objective):
+    """Raise the `ConfigError` of a training set whose exact-model objective at the
+    initial gains, ``objective``, is not finite (``values``: `Evaluator.population_values`
+    there). No step of such a run could count (each one's loss is NaN too), so it is
+    refused before the loop: the error names the first scenario with diverging variants
+    and what makes them diverge where that shows: a drawn key whose values set them apart
+    from the variants that run, else the scenario's overrides."""
+    job = ev.job
+    index = {s.name: i for i, s in enumerate(job.scenarios)}
+    for group, v in zip(ev.vset.groups, values):
+        bad = ~np.all(np.isfinite(np.asarray(v[0])), axis=(-2, -1))  # per variant
+        for name, (start, stop) in zip(group.scenarios, group.slices):
+            b = bad[start:stop]
+            if not b.any():
+                continue
+            i = index[name]
+            scn = job.scenarios[i]
+            why = _separating_draw(ev.vset.draws.get(name, {}), b)
+            if why is None and scn.overrides:
+                given = (f"{k} = {v!r}" for k, v in scn.overrides.items())
+                why = "its overrides: " + ", ".join(given)
+            raise ConfigError(
+                job.source, f"scenario.{i}",
+                f"a scenario whose training variants run at the initial gains: {int(b.sum())} "
+                f"of {b.size} diverge in '{name}' ({scn.config.name}), so the objective starts "
+                f"at {objective:g} and no step could count"
+                + (f"; {why}" if why else "") + " (change that, or the gains' init)",
+            )  # fmt: skip
+    raise ConfigError(
+        job.source, "gains", "initial gains at which the training objective is finite",
+        objective,
+    )  # fmt: skip
+
+
+def _separating_draw(draws: dict, bad) -> str | None:
+    """``"they are those with KEY <= x"`` for a drawn key whose values set the diverging
+    variants (``bad``) apart from the others, else ``None``."""
+    if bad.all():
+        return None
+    for key, x in draws.items():
+        x = np.asarray(x, float)
+        if x[bad].max() < x[~bad].min():
+            return f"they are those with {key} <= {x[bad].max():g}"
+        if x[bad].min() > x[~bad].max():
+            return f"they are those with {key} >= {x[bad].min():g}"
+    return None
 
 
 def _stress_axes(job, group) -> tuple:

@@ -18,6 +18,7 @@ import numpy as np
 import optax
 
 from . import _checkpoint, _scenarios
+from ._problem import refuse_diverged_start
 
 
 @dataclass
@@ -87,7 +88,10 @@ def initial_scores(ev, theta0):
     values = ev.population_values(theta0[None], 0.0)
     ev.set_scales_from([v[0] for v in values])
     ev.set_widths_from([v[0] for v in ev.last_sites])
-    return float(ev.objective_of(values)[0])
+    objective = float(ev.objective_of(values)[0])
+    if not np.isfinite(objective):
+        refuse_diverged_start(ev, values, objective)  # before the loop, with the cause
+    return objective
 
 
 def exact_objective(ev, theta) -> float:
