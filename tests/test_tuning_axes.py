@@ -100,3 +100,14 @@ def test_apply_sets_the_named_axis_only(tmp_path):
     assert float(q.yaw.gains.k1) == pytest.approx(10.0) == float(q.pitch.gains.k1)
     assert tuned.mirrored(("pitch", "yaw")).mirror == ()
     np.testing.assert_allclose(tuned.from_theta(np.asarray(theta)), [10.0, 20.0, 400.0])
+
+
+def test_shipped_two_axis_job_tunes_sixteen_gains():
+    job = tuning.load_job(tuning.DEFAULT_JOB.parent / "tune_two_axis.toml")
+    assert len(job.gains) == 16 and job.tuned_axes == ("pitch", "yaw")
+    assert job.gradient.mode == "reverse"
+    for axis in ("pitch", "yaw"):
+        for name in ("k1", "k2", "L", "lambda0", "lambda1", "lambda2"):
+            assert f"{axis}.{name}" in job.gain_names
+        for name in ("k1", "k2"):
+            assert f"{axis}.current_gains.{name}" in job.gain_names
