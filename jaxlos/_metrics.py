@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from ._params import SITES
 
 DEG = 180.0 / jnp.pi
+URAD = 1e6
 
 # name -> (unit, meaning); also the order of the metrics table.
 METRICS = {
@@ -28,6 +29,8 @@ METRICS = {
     "saturated_fraction": ("", "share of samples with the current command at its limit"),
     "dhat_rms_error": ("rad/s^2", "RMS of d_hat - d (smooth part), steady window; observers"),
     "observer_convergence_s": ("s", "last time |d_hat - d| left the observer band; observers"),
+    "los_jitter_urad": ("urad", "RMS of the LOS pointing error less its fitted line, steady"),
+    "los_peak_urad": ("urad", "half the peak-to-peak LOS pointing error over the steady window"),
     "diverged": ("", "1 if the run went non-finite or past the runaway rate"),
 }
 OBSERVER_METRICS = ("dhat_rms_error", "observer_convergence_s")
@@ -58,16 +61,19 @@ class Accumulator:
     obs_last_out: jax.Array
     bad: jax.Array
     site_e2: dict  # site -> sum of its argument squared over the steady window
+    los: "LOSAccumulator"
 
 
 def init(dtype) -> Accumulator:
     z = jnp.zeros((), dtype)
-    never = -jnp.ones((), dtype)  # "last time out of band": none yet
+    one = jnp.ones((), dtype)
+    never = -one  # "last time out of band": none yet
     return Accumulator(
         n=z, iae=z, itae=z, ise=z, steady_n=z, steady_e2=z, steady_max=z, last_out=never,
         overshoot=jnp.asarray(-jnp.inf, dtype), iq2=z, tv_cmd=z, prev_cmd=z, ripple2=z,
         prev_error=z, n_sat=z,
         obs_e2=z, obs_last_out=never, bad=jnp.zeros((), bool), site_e2={s: z for s in SITES},
+        los=LOSAccumulator(*(z for _ in range(7)), hi=-jnp.inf * one, lo=jnp.inf * one),
     )  # fmt: skip
 
 
@@ -104,7 +110,64 @@ def update(acc: Accumulator, sim, out, k: int) -> Accumulator:
         | (jnp.abs(out.rate[k]) > sim.diverge_rate)
         | ~jnp.isfinite(cmd),
         site_e2={s: acc.site_e2[s] + jnp.where(steady, out.sites[s][k] ** 2, 0.0) for s in SITES},
+        los=_update_los(acc.los, steady, t - sim.steady_start, Ts * e),
     )
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class LOSAccumulator:
+    """The LOS pointing error ``theta`` (the integral of the rate error from the start of
+    the steady window) and what its detrended RMS and its extremes need, in one pass.
+
+    The line through ``theta(tau)`` (``tau`` the time since the window's start) is the
+    running least-squares fit: Welford's running means and co-moments of ``tau`` and
+    ``theta``, and the residual sum of squares grown by each sample's recursive residual
+    (its error against the fit of the samples before it, scaled by its leverage). Every
+    increment of that sum is a square, so it stays exact where the drift is millions of
+    times the jitter, which the textbook ``S_yy - S_xy^2 / S_xx`` would cancel away."""
+
+    theta: jax.Array  # rad, the LOS error at the last steady sample
+    n: jax.Array  # steady samples so far
+    mean_tau: jax.Array
+    mean_theta: jax.Array
+    c_tau: jax.Array  # sum of (tau - mean)^2
+    c_tau_theta: jax.Array  # sum of (tau - mean)(theta - mean)
+    sse: jax.Array  # residual sum of squares about the fitted line
+    hi: jax.Array  # largest theta at a steady sample
+    lo: jax.Array  # smallest theta
+
+
+def _safe_div(num, den):
+    """``num / den`` where ``den > 0``, else 0, with finite derivatives either way."""
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def _update_los(los: LOSAccumulator, steady, tau, increment) -> LOSAccumulator:
+    theta = los.theta + increment
+    n = los.n + 1
+    d_tau, d_theta = tau - los.mean_tau, theta - los.mean_theta
+    # The fit of the samples so far predicts this one; its residual over sqrt(1 + leverage)
+    # adds in quadrature (Brown, Durbin and Evans' recursive residuals). A line fits two
+    # samples exactly: the sum starts growing at the third.
+    residual = d_theta - _safe_div(los.c_tau_theta, los.c_tau) * d_tau
+    leverage = _safe_div(1.0, los.n) + _safe_div(d_tau * d_tau, los.c_tau)
+    grown = jnp.where(los.n >= 2, residual * residual / (1.0 + leverage), 0.0)
+    mean_tau = los.mean_tau + d_tau / n
+    mean_theta = los.mean_theta + d_theta / n
+    new = LOSAccumulator(
+        theta=theta,
+        n=n,
+        mean_tau=mean_tau,
+        mean_theta=mean_theta,
+        c_tau=los.c_tau + d_tau * (tau - mean_tau),
+        c_tau_theta=los.c_tau_theta + d_tau * (theta - mean_theta),
+        sse=los.sse + grown,
+        hi=jnp.maximum(los.hi, theta),
+        lo=jnp.minimum(los.lo, theta),
+    )
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(steady, a, b), new, los)
 
 
 def _rms(mean_square):
@@ -131,6 +194,8 @@ def finalize(acc: Accumulator, sim, has_observer: bool) -> dict:
         "chattering": acc.tv_cmd / steady_time,
         "rate_ripple_deg_s": DEG * _rms(acc.ripple2 / steady_n),
         "saturated_fraction": acc.n_sat / acc.n,
+        "los_jitter_urad": URAD * _rms(_safe_div(acc.los.sse, acc.los.n)),
+        "los_peak_urad": URAD * 0.5 * jnp.where(acc.los.n > 0, acc.los.hi - acc.los.lo, 0.0),
     }
     if has_observer:
         m["dhat_rms_error"] = _rms(acc.obs_e2 / steady_n)
