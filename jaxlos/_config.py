@@ -245,12 +245,18 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
             rate_hz,
         )
     n_current = int(round(ratio))
+    if not horizon * rate_hz < 2.0**62:  # (inf and NaN too): past any count of steps
+        raise s.error("horizon", f"fewer than 2^62 rate-loop periods ({1 / rate_hz:g} s)",
+                      horizon)  # fmt: skip
     n_rate = int(math.floor(horizon * rate_hz + 1e-9))
     if n_rate < 1:
         raise s.error("horizon", f"at least one rate-loop period ({1 / rate_hz:g} s)", horizon)
     substeps = int(s.number("substeps", 1, positive=True, integer=True))
     delay = int(s.number("delay_samples", 0, nonnegative=True, integer=True))
-    seed = s.number("seed", 0, nonnegative=True, integer=True).astype(np.int64)
+    seed = s.number("seed", 0, nonnegative=True, integer=True)
+    if np.any(seed >= 2.0**63):  # past int64: the cast would wrap
+        raise s.error("seed", "an integer in [0, 2^63)", seed)
+    seed = seed.astype(np.int64)
     anti_windup = s.boolean("anti_windup", False)
     if s.has("smoothing_eps"):
         raise s.error(

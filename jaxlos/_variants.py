@@ -95,7 +95,7 @@ def parse_draw(key, spec, source, where, skip=()) -> Draw:
     t = _Reader(source, spec, where + ".")
     t.used.update(skip)
     dist = t.raw("dist", "uniform")
-    if dist not in DISTRIBUTIONS:
+    if not isinstance(dist, str) or dist not in DISTRIBUTIONS:
         raise t.error("dist", "one of " + ", ".join(map(repr, DISTRIBUTIONS)), dist)
     integer = dist == "integers"
     args = tuple(float(t.number(a, integer=integer)) for a in DISTRIBUTIONS[dist])

@@ -223,7 +223,9 @@ def parse_job(table: dict, source) -> Job:
     method = t.string("method", "grad", ("grad", "cmaes"))
     compare_default = [c for c in CONTROLLERS if c != controller]
     compare = t.raw("compare", compare_default)
-    if not isinstance(compare, list) or any(c not in CONTROLLERS for c in compare):
+    if not isinstance(compare, list) or any(
+        not isinstance(c, str) or c not in CONTROLLERS for c in compare
+    ):
         raise t.error("compare", "a list of controllers: " + ", ".join(CONTROLLERS), compare)
     t.done()
     _check_dtype(t, "dtype", dtype)

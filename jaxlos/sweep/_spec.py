@@ -166,7 +166,7 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".", allow_large=False
         if not isinstance(controllers, list) or not controllers:
             raise r.error("controllers", "a non-empty list of controller names", controllers)
         for c in controllers:
-            if c not in CONTROLLERS:
+            if not isinstance(c, str) or c not in CONTROLLERS:
                 raise r.error("controllers", "names among " + ", ".join(CONTROLLERS), c)
         if len(set(controllers)) != len(controllers):
             raise r.error("controllers", "each controller once", controllers)
