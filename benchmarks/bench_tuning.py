@@ -11,8 +11,9 @@ job, variant-steps), the means, and the method with the lowest mean held-out at 
 wall-clock. A result's held-out cost over time is the held-out objective of its
 best-so-far gains by the exact training objective (scored afterwards, in one batched
 call). Methods: ``grad`` (the job as shipped), ``grad_xK`` (K Adam chains side by side
-from the screen's best), ``grad_full`` (full-horizon tangents), ``zeroth`` (zeroth-order
-estimates of the exact objective, same Adam), ``cmaes``. Also the peak memory of one
+from the screen's best), ``grad_full`` (full-horizon tangents), ``homotopy`` and
+``homotopy_xK`` (widths from 1x down to 0.03x their RMS over the run), ``zeroth``
+(zeroth-order estimates of the exact objective, same Adam), ``cmaes``. Also the peak memory of one
 gradient step (``--skip-memory`` leaves it out). Writes results.json and results.md under
 --out. Wall-clock is what the comparison is about: run it on an otherwise idle machine.
 """
@@ -69,6 +70,9 @@ def _variant(job, name):
         return job, "cmaes"
     if name == "grad":
         return job, "grad"
+    if name.startswith("homotopy"):  # widths from 1x down to 0.03x their RMS over the run
+        job = replace(job, smoothing=replace(job.smoothing, factors=(1.0, 0.03)))
+        return _variant(job, "grad" + name[len("homotopy") :])
     if name.startswith("grad_x"):  # several Adam chains side by side
         return replace(job, optimizer=replace(o, starts=int(name[6:]))), "grad"
     if name == "grad_full":  # full-horizon tangents instead of truncated windows

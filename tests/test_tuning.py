@@ -318,3 +318,23 @@ def test_cvar_is_the_mean_of_the_worst_fraction(level):
     worst = np.sort(np.asarray(costs))[::-1][: int(level * 8)]
     assert float(tuning.cvar(costs, level)) == pytest.approx(worst.mean())
     assert float(tuning.mean(costs)) <= float(tuning.smooth_max(costs, 0.5)) <= float(costs.max())
+
+
+@pytest.mark.slow
+def test_reverse_mode_runs_under_the_commands_devices(tmp_path):
+    """`jaxlos tune` with reverse-mode gradients under the command's XLA settings (one
+    device per core): the cotangent reaches the compiled kernel in its sharding."""
+    import subprocess
+    import sys
+
+    path = write_job(
+        tmp_path / "rev.toml",
+        gradient={"mode": "reverse"},
+        optimizer={"steps": 1, "eval_every": 1, "checkpoint_every": 1},
+        train={"variants": 4},
+    )  # fmt: skip  (4: split over 2 devices)
+    cmd = [sys.executable, "-m", "jaxlos.cli", "tune", str(path), "--out", str(tmp_path / "o"),
+           "--no-progress"]  # fmt: skip
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "held-out objective" in run.stdout

@@ -367,6 +367,9 @@ class Evaluator:
         grad = jnp.zeros_like(theta)
         for rows, take in self._chunks(gi, chunk):
             w = jnp.where((np.arange(chunk) < take)[:, None, None], cot[rows], 0.0)
+            # as the kernel was compiled for it (with several devices the cotangent is
+            # sharded over them, and an executable refuses another layout)
+            w = jax.device_put(w, compiled.input_shardings[0][2])
             grad = grad + compiled(theta, self._rows(params, rows), w)[1]
         self.variant_steps += 2 * group.size * group.steps_per_variant  # forward + recompute
         return grad
