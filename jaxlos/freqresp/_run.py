@@ -422,7 +422,7 @@ def _table(p: Plan, rows, out) -> dict:
         axis=np.asarray([p.axis] * len(rows)),
         amp=amps, freq_hz=freqs,
         gain=np.abs(H), gain_db=20 * np.log10(np.abs(H)),
-        phase_deg=np.zeros(len(rows)),  # unwrapped along each curve below
+        phase_deg=None,
         distortion=distortion,
         saturated_fraction=out["n_sat"] / n_win,
         peak_cmd_a=out["peak_cmd"],
@@ -431,15 +431,13 @@ def _table(p: Plan, rows, out) -> dict:
         window_s=p.window_s[[j for _, _, j in rows]],
         cycles=p.cycles[[j for _, _, j in rows]],
     )  # fmt: skip
-    phase = np.angle(H, deg=True)
+    # In (-270, 90] deg: a loop's phase lag from 0 past -180 reads as one curve, without
+    # unwrapping, which a point whose fundamental is below the fit's residual (large
+    # distortion: its phase is noise) would throw off for every point after it.
+    table["phase_deg"] = (np.angle(H, deg=True) + 270.0) % 360.0 - 270.0
     if p.input == "reference":
         S = E / amp_si
         table["sensitivity_db"] = 20 * np.log10(np.abs(S))
-    # Unwrap each (controller, amplitude) curve along frequency, starting near 0 deg.
-    n_f = len(p.freqs)
-    for start in range(0, len(rows), n_f):
-        sl = slice(start, start + n_f)
-        table["phase_deg"][sl] = np.rad2deg(np.unwrap(np.deg2rad(phase[sl])))
     bad = table["diverged"]
     for key in (
         "gain",
