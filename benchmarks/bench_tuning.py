@@ -13,7 +13,8 @@ best-so-far gains by the exact training objective (scored afterwards, in one bat
 call). Methods: ``grad`` (the job as shipped), ``grad_xK`` (K Adam chains side by side
 from the screen's best), ``grad_full`` (full-horizon tangents), ``homotopy`` and
 ``homotopy_xK`` (widths from 1x down to 0.03x their RMS over the run), ``zeroth``
-(zeroth-order estimates of the exact objective, same Adam), ``cmaes``. Also the peak memory of one
+(zeroth-order estimates of the exact objective, same Adam), ``cmaes``, ``cmaes_screen``
+(from the screen's best), ``cmaes_gN`` (N generations). Also the peak memory of one
 gradient step (``--skip-memory`` leaves it out). Writes results.json and results.md under
 --out. Wall-clock is what the comparison is about: run it on an otherwise idle machine.
 """
@@ -68,6 +69,10 @@ def _variant(job, name):
     o, g = job.optimizer, job.gradient
     if name == "cmaes":
         return job, "cmaes"
+    if name == "cmaes_screen":  # CMA-ES from the best of the exact-model screen
+        return replace(job, cmaes=replace(job.cmaes, start="screen")), "cmaes"
+    if name.startswith("cmaes_g"):  # another number of generations
+        return replace(job, cmaes=replace(job.cmaes, generations=int(name[7:]))), "cmaes"
     if name == "grad":
         return job, "grad"
     if name.startswith("homotopy"):  # widths from 1x down to 0.03x their RMS over the run

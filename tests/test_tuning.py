@@ -338,3 +338,23 @@ def test_reverse_mode_runs_under_the_commands_devices(tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "held-out objective" in run.stdout
+
+
+def test_cmaes_can_start_from_the_screen(job, problem, tmp_path):
+    """[cmaes] start = "screen": the first mean is the best of the exact-model screen, so
+    the result is at least as good as that candidate, and the report says so."""
+    j = replace(job, cmaes=replace(job.cmaes, start="screen", generations=2),
+                optimizer=replace(job.optimizer, screen=4))  # fmt: skip
+    result = run_cmaes(j, problem, tmp_path / "out", progress=False)
+    s = result.screen
+    assert s is not None and s["candidates"] == 4 and s["best"] <= s["initial"]
+    assert result.exact_final <= s["best"]
+    start = problem.tuned.to_theta([s["best_gains"][n] for n in problem.tuned.names])
+    es = _cmaes_strategy(j, start)
+    np.testing.assert_allclose(es.mean, start)
+
+
+def _cmaes_strategy(job, theta):
+    from tuning._cmaes import _strategy
+
+    return _strategy(job, theta)

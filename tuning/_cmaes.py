@@ -19,7 +19,7 @@ import numpy as np
 from jaxlos import ConfigError
 
 from . import _checkpoint
-from ._train import Clock, Result, _bar, finish, initial_scores
+from ._train import Clock, Result, _bar, finish, initial_scores, screen
 
 
 class _Normal:
@@ -66,19 +66,27 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     tuned = problem.tuned
     theta0 = tuned.init_theta()
     saved = _checkpoint.load(out, job, "cmaes") if resume else None
-    es = _strategy(job, theta0) if saved is None else _load_strategy(out, saved[1])
 
     exact0 = initial_scores(ev, theta0)
     state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
-                 variant_steps=0, compile_s=0.0)  # fmt: skip
+                 variant_steps=0, compile_s=0.0, screen=None)  # fmt: skip
     best_theta = np.asarray(theta0)
+    clock = Clock(ev)
+    mean0 = theta0
+    if saved is None and job.cmaes.start == "screen" and job.optimizer.screen > 1:
+        starts, scores, state["screen"] = screen(ev, job, tuned, 1)
+        state["screen"]["elapsed_s"] = clock.tick()
+        mean0 = starts[0]
+        if scores[0] < state["best"]:
+            state["best"], best_theta = float(scores[0]), np.asarray(starts[0])
+    es = _strategy(job, mean0) if saved is None else _load_strategy(out, saved[1])
     if saved is not None:
         meta, arrays = saved
         state.update({k: meta.get(k, v) for k, v in state.items()})
         best_theta = arrays["best_theta"]
-    ev.variant_steps = state["variant_steps"]
+        ev.variant_steps = state["variant_steps"]
     compile_before = state["compile_s"]  # compile time of the runs before a resume
-    clock = Clock(ev, state["elapsed"])
+    clock = Clock(ev, state["elapsed"] + clock.tick())
     gens = job.cmaes.generations
     bar = _bar(job, gens, state["step"], progress)
     eps = job.cmaes.factor  # homotopy factor of the model it sees (0: exact)
@@ -123,4 +131,5 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
         if on_step is not None:
             on_step(k + 1)
     bar.close()
-    return finish("cmaes", ev, clock, state, best_theta, theta0, exact0, compile_before)
+    return finish("cmaes", ev, clock, state, best_theta, theta0, exact0, compile_before,
+                  screen=state["screen"])  # fmt: skip

@@ -122,6 +122,7 @@ class CMAES:
     sigma_init: float
     factor: float  # homotopy factor of the model CMA-ES sees (0: the exact model)
     checkpoint_every: int
+    start: str = "initial"  # the first mean: the initial gains, or the screen's best
 
 
 @dataclass(frozen=True)
@@ -459,6 +460,7 @@ def _cmaes(root: _Reader) -> CMAES:
         sigma_init=float(c.number("sigma_init", 0.5, positive=True)),
         factor=float(c.number("factor", 0.0, nonnegative=True)),
         checkpoint_every=int(c.number("checkpoint_every", 5, positive=True, integer=True)),
+        start=c.string("start", "initial", ("initial", "screen")),
     )
     if out.factor > MAX_FACTOR:
         raise c.error("factor", f"a homotopy factor in [0, {MAX_FACTOR:g}]", out.factor)
