@@ -15,7 +15,7 @@ from ..controllers import color_of, label_of  # noqa: E402
 
 def _save(fig, path):
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")  # no clipped axis labels
     plt.close(fig)
     _io.atomic_write(path, buf.getvalue())
     return path
