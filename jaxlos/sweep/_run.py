@@ -1,10 +1,9 @@
 """Running variants: chunks sized to a memory budget, the variant axis sharded over every
 visible device, each finished chunk saved atomically so that ``resume`` runs only the rest.
 
-On several hosts, call ``jax.distributed.initialize()`` before the sweep and run the same
-command on every host: ``jax.devices()`` then lists every host's devices, each chunk is
-spread over all of them, and process 0 writes the files (``out`` must be a folder every
-host can read, for ``resume``).
+Over several processes (``jaxlos sweep --processes N``, after `jax.distributed`'s
+initialize), each process runs its share of the chunks on its own devices and process 0
+gathers them and writes the files (`jaxlos.sweep._processes`).
 """
 
 import contextlib
@@ -29,6 +28,7 @@ from .._loop import init_state, simulate
 from .._metrics import METRICS, OBSERVER_METRICS
 from .._variants import Chunk, plan_chunks
 from ..controllers import CONTROLLERS
+from . import _processes
 from ._grid import Variants, build_variants
 from ._spec import DEFAULT_BUDGET_GB, DEFAULT_CHUNK, SweepSpec, load_spec
 
@@ -154,7 +154,7 @@ def _to_devices(host, sharding, shared):
 
 
 def _fetch(x):
-    if jax.process_count() > 1:
+    if jax.process_count() > 1 and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
@@ -328,7 +328,12 @@ def run_sweep(
     dtype = float_dtype(spec.dtype, spec.source)
     variants = build_variants(spec)  # every check happens here, before any compile
     _sizes.check_sweep(spec, variants, dtype, allow_large)
-    devices = list(devices or jax.devices())
+    multi = jax.process_count() > 1
+    if multi and out is None:
+        raise ConfigError(spec.source, "--out", "an output folder every process can read "
+                          "(a sweep over processes gathers its chunks there)")  # fmt: skip
+    # over processes, each runs whole chunks on its own devices (no collectives)
+    devices = list(devices or (jax.local_devices() if multi else jax.devices()))
     n_dev = len(devices)
     budget = float(memory_budget_gb or spec.memory_budget_gb)
     if budget <= 0:
@@ -338,16 +343,21 @@ def run_sweep(
     cap = spec.chunk_size or default_chunk(devices)
     chunks = plan_chunks(sizes, per_variant, budget * 1e9, cap, n_dev, spec.source)
     writer = out is not None and jax.process_index() == 0
-    # Process 0 alone writes, so it alone holds the folder's lock; the others only read
-    # the chunks of a resumed sweep.
+    # Process 0 alone holds the folder's lock and writes its files; the others save only
+    # the chunks they run.
     claim = contextlib.nullcontext((out, None))
-    if writer:
-        if resume:  # refuse another spec's folder before making anything
-            _resume_plan(Path(out), spec, variants)
-        claim = _io.claim_out_dir(out, overwrite=overwrite, resume=resume)
-    with claim as (_, lock):
-        return _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget,
-                      per_variant, progress, plots, on_chunk, t_start, lock)  # fmt: skip
+    try:
+        if writer:
+            if resume:  # refuse another spec's folder before making anything
+                _resume_plan(Path(out), spec, variants)
+            claim = _io.claim_out_dir(out, overwrite=overwrite, resume=resume)
+        with claim as (_, lock):
+            return _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget,
+                          per_variant, progress, plots, on_chunk, t_start, lock)  # fmt: skip
+    except BaseException as e:
+        if multi:  # so that no other process waits for this one
+            _processes.failed(_processes.namespace(spec), e)
+        raise
 
 
 def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, per_variant,
@@ -355,8 +365,11 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
     n_dev = len(devices)
     done, results, diverged = set(), {}, 0  # results: column -> array over all variants
     damaged = []  # chunks found damaged on resume, run again
+    ns = _processes.namespace(spec)
     if out is not None:
         out = Path(out)
+        if not writer:  # process 0 first cleans the folder and writes sweep.json
+            _processes.wait_setup(ns)
         if resume:
             previous = _resume_plan(out, spec, variants)
             if previous is not None:
@@ -367,6 +380,7 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
         if writer:
             (out / "chunks").mkdir(exist_ok=True)
             _io.write_json(out / "sweep.json", _manifest(spec, variants, chunks, budget, n_dev))
+            _processes.tell(f"{ns}/setup", "ok")
         if resume:
             columns = ["diverged", *(f"{a}.rms_error_deg_s" for a in variants.axes)]
             for c in chunks:
@@ -384,7 +398,7 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
     shared = [shared_leaves(g.params) for g in variants.groups]
     compiled, compile_s, run_s, steps_run = {}, 0.0, 0.0, 0
     memory = {}
-    todo = [c for c in chunks if c.index not in done]
+    todo = _processes.share(chunks, done)
     bar = _progress(todo, progress, spec.name, initial=len(done), total=len(chunks))
     for c in bar:
         g = variants.groups[c.group]
@@ -405,7 +419,7 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
         diverged += int(np.sum(metrics["diverged"]))
         if progress:
             bar.set_postfix(diverged=diverged)
-        if writer:
+        if out is not None:
             _io.write_npz(
                 _chunk_path(out, c.index),
                 spec_hash=np.asarray(spec.hash),
@@ -415,6 +429,12 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
         if on_chunk is not None:
             on_chunk(c.index)
 
+    if jax.process_count() > 1:
+        _processes.tell(f"{ns}/done/{jax.process_index()}", "ok")
+        if not writer:
+            return SweepResult(None, _share_summary(spec, chunks, todo, compile_s, run_s,
+                                                     steps_run, devices, t_start), out)  # fmt: skip
+        diverged += _gather(spec, variants, chunks, done, todo, out, results, ns)
     table = _table(variants, results)
     controllers = list(dict.fromkeys(variants.columns["controller"].tolist()))
     summary = dict(
@@ -440,8 +460,9 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
         ],
         chunks=len(chunks),
         chunk_variants=sorted({c.hi - c.lo for c in chunks}, reverse=True)[:3],
-        chunks_resumed=len(chunks) - len(todo),
-        chunks_run=len(todo),
+        chunks_resumed=len(done),
+        chunks_run=len(chunks) - len(done),
+        chunks_run_here=len(todo),
         chunks_damaged_rerun=damaged,
         lock_taken_over_from_pid=getattr(lock, "stale_pid", None),
         dtype=dtype.name,
@@ -466,6 +487,39 @@ def _sweep(spec, variants, chunks, out, resume, writer, devices, dtype, budget, 
     if writer:
         _io.write_json(out / "summary.json", summary)
     return SweepResult(table, summary, out)
+
+
+def _gather(spec, variants, chunks, done, mine, out, results, ns) -> int:
+    """Process 0: once every other process is done, read the chunks they saved into
+    ``results``; returns their diverged count."""
+    for q in range(1, jax.process_count()):
+        _processes.wait_done(ns, q, out)
+    ran_here = {c.index for c in mine}
+    columns = ["diverged", *(f"{a}.rms_error_deg_s" for a in variants.axes)]
+    diverged = 0
+    for c in chunks:
+        if c.index in done or c.index in ran_here:
+            continue
+        path = _chunk_path(out, c.index)
+        got, why = _load_chunk(path, spec.hash, _rows(variants, c), columns)
+        if got is None:
+            raise _processes.ProcessError(
+                f"{path}: {why} though process {c.index % jax.process_count()} said it was "
+                "saved; run the same command again with --resume"
+            )
+        _store(results, _rows(variants, c), got, variants.n)
+        diverged += int(np.sum(got["diverged"]))
+    return diverged
+
+
+def _share_summary(spec, chunks, mine, compile_s, run_s, steps_run, devices, t_start) -> dict:
+    """What a process other than 0 did (process 0's summary.json has the whole sweep)."""
+    return dict(
+        name=spec.name, process=jax.process_index(), process_count=jax.process_count(),
+        chunks=len(chunks), chunks_run_here=len(mine), compile_s=compile_s, run_s=run_s,
+        variant_steps_run=steps_run, devices=[str(d) for d in devices],
+        wall_s=time.perf_counter() - t_start,
+    )  # fmt: skip
 
 
 def _rows(variants: Variants, c: Chunk):

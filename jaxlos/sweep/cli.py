@@ -11,6 +11,10 @@ def cmd_sweep(args):
     from ._run import run_sweep
     from ._spec import load_spec
 
+    if args.processes is not None:  # before anything starts JAX's backend
+        from ._processes import initialize
+
+        initialize(args.coordinator, args.processes, args.process_id, args.heartbeat_timeout)
     overrides = {}
     if args.memory_budget_gb is not None:
         overrides["memory_budget_gb"] = args.memory_budget_gb
@@ -26,6 +30,11 @@ def cmd_sweep(args):
         allow_large=args.allow_large,
     )
     s = result.summary
+    if result.table is None:  # a process other than 0: process 0 gathers and writes
+        print(f"process {s['process']} of {s['process_count']}: ran {s['chunks_run_here']} "
+              f"of {s['chunks']} chunks in {s['wall_s']:.1f} s into {out}/chunks "
+              "(process 0 writes the table)")  # fmt: skip
+        return
     if s["chunks_damaged_rerun"]:
         print(f"{len(s['chunks_damaged_rerun'])} damaged chunk(s) in {out}/chunks run again: "
               + ", ".join(f"chunk_{i:05d}.npz" for i in s["chunks_damaged_rerun"]))  # fmt: skip
@@ -75,6 +84,26 @@ def register(sub):
         "--allow-large",
         action="store_true",
         help="run past the size limits (variants, variant-steps, table size)",
+    )
+    p.add_argument(
+        "--processes",
+        type=int,
+        help="run over this many processes (jax.distributed; one command per process, "
+        "all with the same arguments and an --out every one can reach); each runs its "
+        "share of the chunks, process 0 writes the files",
+    )
+    p.add_argument("--process-id", type=int, default=0, help="this process, 0 .. --processes - 1")
+    p.add_argument(
+        "--coordinator",
+        default="127.0.0.1:12355",
+        help="host:port of process 0, where the processes meet (with --processes)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=100,
+        help="seconds after which a silent process counts as dead and the others stop "
+        "(with --processes; the chunks saved are kept for --resume)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verbose", action="store_true", help="print the run summary")
