@@ -2,7 +2,7 @@
 
 Variants are independent, so splitting the variant axis over devices needs no
 communication: inside a jitted function `spread` asks XLA's partitioner to lay the
-leading axis of every leaf out over a one-axis mesh of ``jax.devices()``, and each device
+leading axis of every leaf out over a one-axis mesh of ``jax.local_devices()``, and each device
 runs its share. On a CPU this only matters when the process was started with one jax
 device per core (``XLA_FLAGS=--xla_force_host_platform_device_count=N``, which the
 ``jaxlos`` command and `jaxlos.use_fast_cpu` set; see benchmarks/README.md for why that
@@ -20,8 +20,9 @@ from ._fast_cpu import ONE_KERNEL, warn_if_slow
 
 
 def variant_sharding(devices=None) -> NamedSharding:
-    """The sharding that splits a leading variant axis over ``devices`` (all by default)."""
-    mesh = Mesh(np.asarray(devices or jax.devices()), ("variants",))
+    """The sharding that splits a leading variant axis over ``devices`` (by default this
+    process's: in a sweep over processes each runs whole chunks on its own)."""
+    mesh = Mesh(np.asarray(devices or jax.local_devices()), ("variants",))
     return NamedSharding(mesh, PartitionSpec("variants"))
 
 
@@ -30,7 +31,7 @@ def spread(tree, size: int):
 
     A no-op with one device, or when ``size`` is not a multiple of the device count
     (every device then keeps the whole batch, as without sharding)."""
-    n = jax.device_count()
+    n = jax.local_device_count()
     if n == 1 or size % n:
         return tree
     sharding = variant_sharding()
@@ -69,7 +70,7 @@ def chunk_size(size: int) -> int:
     layer's planner (`jaxlos.chunk_size`: a multiple of the device count)."""
     from ._variants import chunk_size as balanced
 
-    n_dev = jax.device_count()
+    n_dev = jax.local_device_count()
     target = CHUNK_PER_DEVICE * n_dev
     if not loops_are_one_kernel() or size < MIN_PASSES * target:
         return size

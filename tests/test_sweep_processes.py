@@ -18,11 +18,13 @@ import jaxlos
 pytestmark = pytest.mark.slow
 
 CASE2 = jaxlos.shipped_configs() / "case2.toml"
-# 16 chunks of 2 variants, each a few tenths of a second: a process can be killed mid-run
+# 8 chunks of 4 variants, each a few tenths of a second: a process can be killed mid-run.
+# 4 variants are split over the devices of one process (2 or 4 on CI), not of both:
+# spread over all of them, a chunk would need devices of another process.
 SPEC = f"""
 config = "{CASE2}"
 controllers = ["pid"]
-chunk_size = 2
+chunk_size = 4
 [overrides]
 "sim.horizon" = 0.3
 "metrics.steady_start" = 0.1
@@ -99,13 +101,13 @@ def test_two_processes_give_the_one_process_table(spec, reference, tmp_path):
     out = tmp_path / "two"
     (rc0, text0), (rc1, text1) = _finish(_two(spec, out))
     assert rc0 == 0 and rc1 == 0, text0 + text1
-    assert "process 1 of 2: ran 8 of 16 chunks" in text1, text1
+    assert "process 1 of 2: ran 4 of 8 chunks" in text1, text1
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["process_count"] == 2 and summary["chunks_run_here"] == 8
-    assert summary["chunks_run"] == 16
+    assert summary["process_count"] == 2 and summary["chunks_run_here"] == 4
+    assert summary["chunks_run"] == 8
     assert sorted(p.name for p in (out / "chunks").iterdir()) == [
-        f"chunk_{i:05d}.npz" for i in range(16)
+        f"chunk_{i:05d}.npz" for i in range(8)
     ]
 
 
@@ -124,13 +126,13 @@ def test_a_killed_process_stops_the_run_and_resume_finishes_it(spec, reference, 
     assert rc1 == -signal.SIGKILL and rc0 != 0, text0
     assert not (out / "results.csv").exists()
     saved = len(list((out / "chunks").glob("chunk_*.npz")))
-    assert 1 <= saved < 16, saved
+    assert 1 <= saved < 8, saved
 
     (rc0, text0), (rc1, text1) = _finish(_two(spec, out, "--resume"))
     assert rc0 == 0 and rc1 == 0, text0 + text1
     assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["chunks_resumed"] == saved and summary["chunks_run"] == 16 - saved
+    assert summary["chunks_resumed"] == saved and summary["chunks_run"] == 8 - saved
 
 
 def test_a_refused_start_stops_every_process(spec, tmp_path):
