@@ -20,6 +20,10 @@ from ._gimbal import gimbal_rates as gimbal_rates
 from ._gimbal import joint_accelerations as joint_accelerations
 from ._gimbal import kinetic_energy as kinetic_energy
 from ._gimbal import pitch_acceleration as pitch_acceleration
+from ._io import atomic_write as atomic_write
+from ._io import claim_out_dir as claim_out_dir
+from ._io import write_json as write_json
+from ._io import write_npz as write_npz
 from ._loop import LoopState as LoopState
 from ._loop import SimResult as SimResult
 from ._loop import StepInputs as StepInputs
@@ -47,6 +51,10 @@ from ._params import with_values as with_values
 from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
 from ._signals import Signal as Signal
+from ._sizes import MAX_VARIANT_STEPS as MAX_VARIANT_STEPS
+from ._sizes import MAX_VARIANTS as MAX_VARIANTS
+from ._sizes import SizeError as SizeError
+from ._sizes import check_size as check_size
 from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
 from ._variants import Chunk as Chunk
 from ._variants import Draw as Draw

@@ -38,7 +38,7 @@ def _num(x) -> str:
     return f"{x:.3g}"
 
 
-def check(source, key, what, estimate, limit, allow_large=False, unit=""):
+def check_size(source, key, what, estimate, limit, allow_large=False, unit=""):
     """Refuse ``estimate`` past ``limit`` (unless ``allow_large``)."""
     if not allow_large and not estimate <= limit:
         raise SizeError(source, key, what, estimate, limit, unit)
@@ -87,11 +87,11 @@ def check_simulate(params: dict, source, allow_large=False):
     """``jaxlos simulate``: steps, traces and delay line of each controller's run."""
     for p in params.values():
         check_delay(p, source)
-        check(source, "sim.horizon", "current-loop steps", steps_of(p), MAX_SIMULATE_STEPS,
+        check_size(source, "sim.horizon", "current-loop steps", steps_of(p), MAX_SIMULATE_STEPS,
               allow_large)  # fmt: skip
-        check(source, "sim.delay_samples", "GB of delay line", gb(delay_bytes(p)),
+        check_size(source, "sim.delay_samples", "GB of delay line", gb(delay_bytes(p)),
               gb(MAX_BYTES), allow_large)  # fmt: skip
-        check(source, "sim.horizon", "GB of traces", gb(trace_bytes(p)), gb(MAX_BYTES),
+        check_size(source, "sim.horizon", "GB of traces", gb(trace_bytes(p)), gb(MAX_BYTES),
               allow_large)  # fmt: skip
 
 
@@ -124,41 +124,18 @@ def grid_count(table: dict) -> tuple:
 
 def check_sweep_count(table: dict, source, allow_large=False):
     n, key = grid_count(table)
-    check(source, key, "variants", n, MAX_VARIANTS, allow_large)
+    check_size(source, key, "variants", n, MAX_VARIANTS, allow_large)
 
 
 def check_sweep(spec, variants, dtype, allow_large=False):
     """A built sweep: its variant-steps and its results table."""
     steps = sum(len(g.rows) * g.steps for g in variants.groups)
     horizon_key = "sim.horizon" if "sim.horizon" not in spec.axis_keys else "grid (sim.horizon)"
-    check(spec.source, horizon_key, "variant-steps", steps, MAX_VARIANT_STEPS, allow_large)
+    check_size(spec.source, horizon_key, "variant-steps", steps, MAX_VARIANT_STEPS, allow_large)
     columns = len(variants.columns) + len(variants.axes) * 16 + 1
     table = variants.n * columns * 8 * 2  # the npz columns and the CSV being written
-    check(spec.source, "grid", "GB of results table", gb(table), gb(MAX_BYTES), allow_large)
+    check_size(spec.source, "grid", "GB of results table", gb(table), gb(MAX_BYTES), allow_large)
     for g in variants.groups:
         check_delay(g.params, spec.source)
-        check(spec.source, "sim.delay_samples", "GB of delay line per variant",
+        check_size(spec.source, "sim.delay_samples", "GB of delay line per variant",
               gb(delay_bytes(g.params, dtype.itemsize)), gb(MAX_BYTES), allow_large)  # fmt: skip
-
-
-def check_tune(job, allow_large=False):
-    """A tuning job, from its keys alone (before any variant is drawn): the variants of
-    each set and the variant-steps of the optimisation."""
-    from ._config import read_toml
-
-    n_scn = len(job.scenarios)
-    n_ctrl = 1 + len(job.compare)
-    for name, spec, factor in (("train", job.train, 1), ("heldout", job.heldout, n_ctrl)):
-        check(job.source, f"{name}.variants", "variants per set",
-              spec.variants * n_scn * factor, MAX_VARIANTS, allow_large)  # fmt: skip
-    steps = 0.0
-    for scn in job.scenarios:
-        sim = read_toml(scn.config).get("sim", {})
-        sim = {**sim, **{k[4:]: v for k, v in scn.overrides.items() if k.startswith("sim.")}}
-        hz, sub = sim.get("current_loop_hz", 20000.0), sim.get("substeps", 1)
-        if not all(isinstance(x, (int, float)) and x > 0 for x in (hz, sub)):
-            continue  # the loader reports it
-        steps += job.train.variants * job.train.horizon * hz * sub
-    steps *= max(job.optimizer.steps, 1)
-    check(job.source, "train.variants", "variant-steps of training", steps, MAX_VARIANT_STEPS,
-          allow_large)  # fmt: skip

@@ -90,9 +90,13 @@ def test_diverged_variant_is_flagged_and_the_rest_kept(batch_run):
     metrics = jax.device_get(result.metrics)["pitch"]
     np.testing.assert_array_equal(np.asarray(metrics["diverged"], bool), DIVERGED)
     assert not np.all(np.isfinite(np.asarray(result.final_state.plant.rate[1])))
-    for k in (0, 2, 3):
+    meaningless = ("settling_time_s", "saturated_fraction", "observer_convergence_s")
+    for k, diverged in enumerate(DIVERGED):
         for name, value in metrics.items():
-            assert np.isfinite(value[k]), (k, name)
+            if diverged and name in meaningless:  # NaN: no number that reads as a result
+                assert np.isnan(value[k]), (k, name)
+            elif not diverged:
+                assert np.isfinite(value[k]), (k, name)
     for k, single in enumerate(singles):
         assert bool(single.metrics["pitch"]["diverged"]) == DIVERGED[k]
     # variants differ from each other (the batch is not one run repeated)

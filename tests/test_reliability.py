@@ -16,8 +16,9 @@ from _tuning_job import write_job
 
 import jaxlos
 from jaxlos import _io, cli, commands, sweep
-from jaxlos._sizes import SizeError, check_tune
+from jaxlos._sizes import SizeError
 from jaxlos.sweep._spec import spec_from_dict
+from tuning._tune import check_tune
 
 SHORT = ["--set", "sim.horizon=0.06", "--set", "metrics.steady_start=0.03"]
 CASE2 = jaxlos.shipped_configs() / "case2.toml"

@@ -8,8 +8,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxlos import ConfigError
-from jaxlos._io import write_npz
+from jaxlos import ConfigError, write_npz
 
 NAME = "checkpoint.npz"
 

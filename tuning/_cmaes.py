@@ -66,6 +66,7 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     tuned = problem.tuned
     theta0 = tuned.init_theta()
     saved = _checkpoint.load(out, job, "cmaes") if resume else None
+    es = None if saved is None else _load_strategy(out, saved[1])  # refused before compiling
 
     exact0 = initial_scores(ev, theta0)
     state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
@@ -79,7 +80,8 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
         mean0 = starts[0]
         if scores[0] < state["best"]:
             state["best"], best_theta = float(scores[0]), np.asarray(starts[0])
-    es = _strategy(job, mean0) if saved is None else _load_strategy(out, saved[1])
+    if es is None:
+        es = _strategy(job, mean0)
     if saved is not None:
         meta, arrays = saved
         state.update({k: meta.get(k, v) for k, v in state.items()})

@@ -17,8 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from jaxlos import METRICS, SITE_METRICS, SITES, read_toml, simulate_batch
-from jaxlos._io import atomic_write, write_json
+from jaxlos import METRICS, SITE_METRICS, SITES, atomic_write, read_toml, simulate_batch, write_json
 from jaxlos.controllers import CONTROLLERS
 
 from . import _plots, _scenarios

@@ -3,8 +3,7 @@
 import time
 from pathlib import Path
 
-from jaxlos._io import claim_out_dir, write_json
-from jaxlos._sizes import check_tune
+from jaxlos import MAX_VARIANT_STEPS, MAX_VARIANTS, check_size, claim_out_dir, read_toml, write_json
 
 from . import _checkpoint, _report
 from ._cmaes import run_cmaes
@@ -61,3 +60,24 @@ def _run(job, problem, method, out, resume, progress, on_step, report, t0, extra
         summary["out"] = str(out)
         write_json(out / "report.json", summary)
     return result, summary
+
+
+def check_tune(job, allow_large=False):
+    """A tuning job, from its keys alone (before any variant is drawn): the variants of
+    each set and the variant-steps of the optimisation."""
+    n_scn = len(job.scenarios)
+    n_ctrl = 1 + len(job.compare)
+    for name, spec, factor in (("train", job.train, 1), ("heldout", job.heldout, n_ctrl)):
+        check_size(job.source, f"{name}.variants", "variants per set",
+              spec.variants * n_scn * factor, MAX_VARIANTS, allow_large)  # fmt: skip
+    steps = 0.0
+    for scn in job.scenarios:
+        sim = read_toml(scn.config).get("sim", {})
+        sim = {**sim, **{k[4:]: v for k, v in scn.overrides.items() if k.startswith("sim.")}}
+        hz, sub = sim.get("current_loop_hz", 20000.0), sim.get("substeps", 1)
+        if not all(isinstance(x, (int, float)) and x > 0 for x in (hz, sub)):
+            continue  # the loader reports it
+        steps += job.train.variants * job.train.horizon * hz * sub
+    steps *= max(job.optimizer.steps, 1)
+    check_size(job.source, "train.variants", "variant-steps of training", steps, MAX_VARIANT_STEPS,
+          allow_large)  # fmt: skip

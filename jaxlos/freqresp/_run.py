@@ -223,7 +223,7 @@ def plan(config, input="base", axis="pitch", base_axis=None, controllers=(None,)
     names = tuple(controllers)
     n_var = len(freqs) * len(amps) * len(names)
     steps = n_var * n_rate * int(params.sim.n_current) * int(params.sim.substeps)
-    _sizes.check(source, "--freqs", "variant-steps (the lowest frequency sets the horizon)",
+    _sizes.check_size(source, "--freqs", "variant-steps (the lowest frequency sets the horizon)",
                  steps, _sizes.MAX_VARIANT_STEPS, allow_large)  # fmt: skip
     return Plan(
         source=source, input=input, axis=axis, base_axis=base_axis if input == "base" else None,
