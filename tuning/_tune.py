@@ -14,7 +14,8 @@ METHODS = {"grad": run_grad, "cmaes": run_cmaes}
 
 
 def default_out(job, method: str) -> Path:
-    return Path("runs") / (job.name if method == "grad" else f"{job.name}_cmaes")
+    """``runs/<job>`` for the job's own method, ``runs/<job>_<method>`` for another."""
+    return Path("runs") / (job.name if method == job.method else f"{job.name}_{method}")
 
 
 def tune(job, out=None, method=None, resume=False, overwrite=False, progress=True,
