@@ -503,6 +503,25 @@ def _draws(r: _Reader) -> dict:
     return out
 
 
+def _scenario_head(r: _Reader, source: Path, names: set, what: str):
+    """``(config path, name, overrides)`` of a ``[[scenario]]`` or ``[[stress]]`` table;
+    ``names``: the names taken so far (this one is added)."""
+    config = r.raw("config")
+    if not isinstance(config, str):
+        raise r.error("config", "a scenario TOML path (relative to the job or configs/)")
+    path = resolve_config(source, config)
+    if path is None:
+        raise r.error("config", "an existing scenario TOML file", config)
+    name = r.raw("name", Path(config).stem)
+    if not isinstance(name, str) or name in names:
+        raise r.error("name", f"a name not used by another {what}", name)
+    names.add(name)
+    overrides = r.raw("overrides", {})
+    if not isinstance(overrides, dict):
+        raise r.error("overrides", "a table of dotted keys", overrides)
+    return path, name, overrides
+
+
 def _scenarios(root: _Reader, source: Path, widen: float, window: int) -> tuple:
     items = root.raw("scenario", [])
     if not isinstance(items, list) or not items:
@@ -510,19 +529,7 @@ def _scenarios(root: _Reader, source: Path, widen: float, window: int) -> tuple:
     out, names = [], set()
     for i, item in enumerate(items):
         r = _Reader(source, item, f"scenario.{i}.")
-        config = r.raw("config")
-        if not isinstance(config, str):
-            raise r.error("config", "a scenario TOML path (relative to the job or configs/)")
-        path = resolve_config(source, config)
-        if path is None:
-            raise r.error("config", "an existing scenario TOML file", config)
-        name = r.raw("name", Path(config).stem)
-        if not isinstance(name, str) or name in names:
-            raise r.error("name", "a name not used by another scenario", name)
-        names.add(name)
-        overrides = r.raw("overrides", {})
-        if not isinstance(overrides, dict):
-            raise r.error("overrides", "a table of dotted keys", overrides)
+        path, name, overrides = _scenario_head(r, source, names, "scenario")
         weight = float(r.number("weight", 1.0, positive=True))
         if r.has("eps_scale"):
             raise r.error("eps_scale", "no eps_scale any more: widths are per site and per "
@@ -546,19 +553,7 @@ def _stresses(root: _Reader, source: Path, heldout: SetSpec, tuned_axes: tuple) 
     out, names = [], set()
     for i, item in enumerate(items):
         r = _Reader(source, item, f"stress.{i}.")
-        config = r.raw("config")
-        if not isinstance(config, str):
-            raise r.error("config", "a scenario TOML path (relative to the job or configs/)")
-        path = resolve_config(source, config)
-        if path is None:
-            raise r.error("config", "an existing scenario TOML file", config)
-        name = r.raw("name", Path(config).stem)
-        if not isinstance(name, str) or name in names:
-            raise r.error("name", "a name not used by another stress scenario", name)
-        names.add(name)
-        overrides = r.raw("overrides", {})
-        if not isinstance(overrides, dict):
-            raise r.error("overrides", "a table of dotted keys", overrides)
+        path, name, overrides = _scenario_head(r, source, names, "stress scenario")
         for old in ("train", "heldout"):
             if r.has(old):
                 raise r.error(
