@@ -63,26 +63,9 @@ def _terms(theta, p1, static: Static):
     )
 
 
-def _forward(theta, params, static: Static):
-    """Values ``(B, A, T)`` and Jacobian ``(B, A, T, d)`` by flattened jvps."""
-    d = theta.shape[0]
-    B = jax.tree_util.tree_leaves(params)[0].shape[0]
-    rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, d, axis=0), params)
-    tangents = jnp.tile(jnp.eye(d, dtype=theta.dtype), (B, 1))
-
-    def one(pair):
-        p1, v = pair
-        return jax.jvp(lambda th: _terms(th, p1, static), (theta,), (v,))
-
-    values, jac = map_variants(one, (rep, tangents))
-    values = values.reshape((B, d) + values.shape[1:])[:, 0]
-    jac = jac.reshape((B, d) + jac.shape[1:])
-    return values, jnp.moveaxis(jac, 1, -1)
-
-
 def _forward_rows(thetas, params, static: Static):
-    """`_forward` with one gain vector per variant, ``thetas`` ``(B, d)``: the lanes of
-    several Adam chains in one batch."""
+    """Values ``(B, A, T)`` and Jacobian ``(B, A, T, d)`` by flattened jvps, one gain vector
+    per variant (``thetas`` ``(B, d)``), so that several Adam chains share one batch."""
     B, d = thetas.shape
     rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, d, axis=0), params)
     tangents = jnp.tile(jnp.eye(d, dtype=thetas.dtype), (B, 1))
@@ -151,7 +134,7 @@ class Evaluator:
         self._cache = {}
 
     def static(self, kind: str, group) -> Static:
-        if kind in ("forward", "forward_rows"):
+        if kind == "forward":
             return Static(self.tuned, self.metrics, self.axes, group.window)
         if kind == "reverse":
             return Static(self.tuned, self.metrics, self.axes, group.window, True)
@@ -203,8 +186,7 @@ class Evaluator:
         key = (kind, gi, extra)
         if key in self._cache:
             return self._cache[key]
-        fn = {"forward": _forward, "forward_rows": _forward_rows, "reverse": _reverse,
-              "population": _population}[kind]  # fmt: skip
+        fn = {"forward": _forward_rows, "reverse": _reverse, "population": _population}[kind]
         static = self.static(kind, self.vset.groups[gi])
         chunk = n_rows
         while True:
@@ -284,18 +266,16 @@ class Evaluator:
         ``self.dropped``): one chaotic variant cannot steer the step.
         """
         theta = jnp.asarray(theta, self.dtype)
+        if self.job.gradient.mode == "forward":
+            losses, grads = self.values_and_grads(theta[None], factor)
+            return float(losses[0]), grads[0]
         loss, grad = 0.0, jnp.zeros_like(theta)
         self.dropped = 0
         for gi in range(len(self.vset.groups)):
             params = self.smoothed(gi, factor)
-            if self.job.gradient.mode == "forward":
-                values, jac = self._forward(gi, theta, params)
-                obj, g, dropped = self._combine(gi, values, jac)
-            else:
-                values = self.population_values(theta[None], factor)[gi][0]
-                obj, cot = self._objective_and_cotangent(gi, values)
-                g, dropped = self._reverse(gi, theta, params, cot), 0
-            loss, grad, self.dropped = loss + obj, grad + g, self.dropped + dropped
+            values = self.population_values(theta[None], factor)[gi][0]
+            obj, cot = self._objective_and_cotangent(gi, values)
+            loss, grad = loss + obj, grad + self._reverse(gi, theta, params, cot)
         return float(loss), np.asarray(grad)
 
     def values_and_grads(self, thetas, factor):
@@ -316,7 +296,7 @@ class Evaluator:
             )
             rows_theta = jnp.repeat(thetas, B, axis=0)
             args = lambda c, th=rows_theta, p=tiled: (th[:c], self._rows(p, np.arange(c)))  # noqa: E731
-            compiled, chunk = self._kernel("forward_rows", gi, args, K * B, (K,))
+            compiled, chunk = self._kernel("forward", gi, args, K * B, (K,))
             vals, jacs = [], []
             for c in split_chunks(K * B, chunk):
                 rows = np.minimum(np.arange(c.lo, c.lo + c.size), K * B - 1)
@@ -348,17 +328,6 @@ class Evaluator:
             g, dropped = robust_sum(shares, self.job.gradient.clip_factor)
             return obj, g, dropped
         return obj, jnp.einsum("bat,batd->d", cot, jac), 0
-
-    def _forward(self, gi, theta, params):
-        group = self.vset.groups[gi]
-        args = lambda c: (theta, self._rows(params, np.arange(c)))  # noqa: E731
-        compiled, chunk = self._kernel("forward", gi, args, group.size)
-        vals, jacs = [], []
-        for rows, take in self._chunks(gi, chunk):
-            v, j = compiled(theta, self._rows(params, rows))
-            vals.append(v[:take]), jacs.append(j[:take])
-        self.variant_steps += self.tuned.size * group.size * group.steps_per_variant
-        return jnp.concatenate(vals), jnp.concatenate(jacs)
 
     def _reverse(self, gi, theta, params, cot):
         group = self.vset.groups[gi]
