@@ -90,11 +90,10 @@ def exogenous(params: Params, t, sines=None, sine_rates=None) -> Exogenous:
     """The scenario's signals at time ``t``. ``sines`` and ``sine_rates``: where the caller
     has them (`_fast.anchor`), the ``(sin, cos)`` of each signal's sine phases at ``t``
     and their time derivatives, in `scenario_signals` order."""
-    n = len(scenario_signals(params))
-    sines = sines or (None,) * n
-    sine_rates = sine_rates or (None,) * n
-    at = [dict(sines=sc, sine_rates=dsc) for sc, dsc in zip(sines, sine_rates)]
     signals = scenario_signals(params)
+    sines = sines or (None,) * len(signals)
+    sine_rates = sine_rates or (None,) * len(signals)
+    at = [dict(sines=sc, sine_rates=dsc) for sc, dsc in zip(sines, sine_rates)]
     base = [_signals.value_and_rate(signals[i], t, **at[i]) for i in range(3)]
     loads = tuple(
         _signals.value(signals[3 + k], t, at[3 + k]["sines"]) for k in range(len(params.axes))

@@ -188,7 +188,6 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
                 state["best"], best_theta = float(scores[0]), np.asarray(starts[0])
         state["estimator"] = _choose_estimator(job, problem, ev, np.asarray(thetas[0]), state,
                                                check_chaos)  # fmt: skip
-        state["checks_elapsed_s"] = clock.tick()
     steps = job.optimizer.steps
     bar = _bar(job, steps, state["step"], progress)
 
