@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def heldout_curve(problem, result):
     """``[(elapsed_s, held-out objective of the result so far)]`` for one run."""
-    from tuning._train import initial_scores
+    from jaxlos.tuning._train import initial_scores
 
     tuned = problem.tuned
     rows = [r for r in result.history if r.get("exact", "") != ""]
@@ -117,8 +117,9 @@ def at_time(curve, t):
 def run_methods(job_path, out, methods, seeds):
     """Each method on each training seed (seed-major, so that the host's slow and fast
     phases fall on every method), scored on the one held-out set."""
-    import tuning
-    from tuning._tune import tune
+    from jaxlos.tuning._tune import tune
+
+    from jaxlos import tuning
 
     base = tuning.load_job(job_path)
     runs = {m: [] for m in methods}
@@ -168,9 +169,10 @@ def probe_memory(horizon: float, mode: str):
 
     ``mode`` "forward", "reverse" (checkpointed blocks) or "reverse_plain" (jax.grad
     through the plain scan: compiled only, to read the footprint it would need)."""
-    import tuning
-    from tuning import _grad
-    from tuning._train import initial_scores
+    from jaxlos.tuning import _grad
+    from jaxlos.tuning._train import initial_scores
+
+    from jaxlos import tuning
 
     job = tuning.load_job(ROOT / "configs" / "tune_default.toml")
     job = replace(

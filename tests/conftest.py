@@ -5,8 +5,21 @@ Set ``JAXLOS_TEST_X64=0`` to run the whole suite in float32.
 """
 
 import os
+import sys
+from pathlib import Path
 
-import jax
+# The tests check the installed jaxlos, as a src/ layout would: `python -m pytest` at the
+# root puts the checkout first on sys.path, and the checkout's jaxlos lacks the packages
+# the wheel maps in from configs/ and tuning/. Under `pip install -e .` the installed
+# copy is the checkout.
+_ROOT = Path(__file__).resolve().parent.parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _ROOT]
+try:
+    import jaxlos  # noqa: E402, F401 (imported here, before any test puts the checkout back)
+except ModuleNotFoundError as e:
+    raise SystemExit(f"jaxlos is not installed ({e}): pip install -e '.[test]' first") from e
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -54,8 +67,9 @@ def compile_log():
 def no_tuning_compile(monkeypatch):
     """Tuning's compiler and jaxlos' simulator fail the test if called: bad input must be
     refused before anything compiles."""
+    from jaxlos.tuning import _grad, _report
+
     import jaxlos
-    from tuning import _grad, _report
 
     def refuse(*args, **kwargs):
         raise AssertionError("compiled before the input was checked")

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 import tomli_w
 from _tuning_job import JOB
+from jaxlos.tuning import _grad
 
-import tuning
-from jaxlos import ConfigError, freqresp
+from jaxlos import ConfigError, freqresp, tuning
 from jaxlos.cli import run as cli_run
-from tuning import _grad
 
 X64 = JOB["tune"]["dtype"] == "float64"
 FAST = {"settle_s": 0.02, "measure_s": 0.02}  # a window of one cycle from 0.05 s (20 Hz)

@@ -128,8 +128,8 @@ def test_fuzzed_sweep_specs_load_or_raise_config_error(case):
 
 
 def _job(name, table):
-    from tuning import parse_job, prepare
-    from tuning._tune import check_tune
+    from jaxlos.tuning import parse_job, prepare
+    from jaxlos.tuning._tune import check_tune
 
     job = parse_job(table, CONFIGS / (name if name != "tiny" else "tiny.toml"))
     if name == "tiny":

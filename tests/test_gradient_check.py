@@ -7,11 +7,10 @@ where the exact model improves."""
 import jax
 import pytest
 from _tuning_job import write_job
+from jaxlos.tuning import _check
+from jaxlos.tuning._train import initial_scores
 
-import tuning
-from jaxlos import SITES
-from tuning import _check
-from tuning._train import initial_scores
+from jaxlos import SITES, tuning
 
 SETTING = dict(
     gains={"k1": {"lower": 2.0, "upper": 2000.0}, "L": {"lower": 0.5, "upper": 2000.0}},

@@ -82,8 +82,9 @@ def test_los_jitter_has_a_finite_gradient():
 def test_los_metrics_reach_the_table_and_the_objective_terms():
     """The reproduce / simulate table and the tuning job's metric terms take them from
     jaxlos.METRICS."""
+    from jaxlos.tuning._job import OBJECTIVE_METRICS
+
     from jaxlos.commands import metrics_table
-    from tuning._job import OBJECTIVE_METRICS
 
     row = {k: 1.0 for k in jaxlos.METRICS}
     header = metrics_table({"pid": {"pitch": row}}).splitlines()[0]

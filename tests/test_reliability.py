@@ -13,12 +13,12 @@ import time
 import numpy as np
 import pytest
 from _tuning_job import write_job
+from jaxlos.tuning._tune import check_tune
 
 import jaxlos
 from jaxlos import _io, cli, commands, sweep
 from jaxlos._sizes import SizeError
 from jaxlos.sweep._spec import spec_from_dict
-from tuning._tune import check_tune
 
 SHORT = ["--set", "sim.horizon=0.06", "--set", "metrics.steady_start=0.03"]
 CASE2 = jaxlos.shipped_configs() / "case2.toml"
@@ -180,7 +180,7 @@ def test_sweep_horizon_axis_refused(tmp_path):
 
 
 def test_tune_variants_refused_before_drawing(tmp_path):
-    from tuning import load_job
+    from jaxlos.tuning import load_job
 
     job = load_job(write_job(tmp_path / "job.toml", train={"variants": 1_000_000_000}))
     with pytest.raises(SizeError, match="train.variants"):
@@ -310,7 +310,7 @@ def test_two_runs_racing_into_one_new_folder(tmp_path):
 
 @pytest.mark.parametrize("damage", [b"", b"PK\x03\x04garbled", None])
 def test_damaged_checkpoint_is_refused_and_kept(tmp_path, damage):
-    from tuning import _checkpoint, load_job
+    from jaxlos.tuning import _checkpoint, load_job
 
     job = load_job(write_job(tmp_path / "job.toml"))
     out = tmp_path / "out"
@@ -341,7 +341,7 @@ def test_diverging_simulate_writes_figures_and_no_stale_ones(tmp_path, capsys):
 
 @pytest.mark.parametrize("lower", [0.0, -5.0])
 def test_linear_bounds_keep_gains_the_loader_accepts(tmp_path, lower):
-    from tuning import load_job
+    from jaxlos.tuning import load_job
 
     gains = {"k1": {"lower": lower, "upper": 2000.0, "init": 10.0, "log": False}}
     with pytest.raises(jaxlos.ConfigError, match=r"gains\.k1\.lower.*> 0"):
@@ -349,7 +349,7 @@ def test_linear_bounds_keep_gains_the_loader_accepts(tmp_path, lower):
 
 
 def test_linear_bounds_may_reach_zero_where_the_controller_allows_it(tmp_path):
-    from tuning import load_job
+    from jaxlos.tuning import load_job
 
     job = {
         "tune": {"controller": "pid", "compare": []},
@@ -381,7 +381,7 @@ def test_tune_diverging_at_the_start_is_refused_before_the_loop(tmp_path, capsys
 
 
 def test_diverging_variants_named_by_the_draw_that_sets_them_apart():
-    from tuning._problem import _separating_draw
+    from jaxlos.tuning._problem import _separating_draw
 
     draws = {"a": np.array([1.0, 2.0, 3.0, 4.0]), "b": np.array([0.5, 0.1, 0.9, 0.2])}
     assert _separating_draw(draws, np.array([False, True, False, True])) == (

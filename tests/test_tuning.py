@@ -11,14 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from _tuning_job import JOB, write_job  # noqa: F401 (JOB: the tiny job, shared)
+from jaxlos.tuning import _checkpoint, _scenarios
+from jaxlos.tuning._cmaes import run_cmaes
+from jaxlos.tuning._report import exact_params
+from jaxlos.tuning._train import run_grad
 
 import jaxlos
-import tuning
-from jaxlos import cli
-from tuning import _checkpoint, _scenarios
-from tuning._cmaes import run_cmaes
-from tuning._report import exact_params
-from tuning._train import run_grad
+from jaxlos import cli, tuning
 
 X64 = jax.config.jax_enable_x64
 
@@ -355,6 +354,6 @@ def test_cmaes_can_start_from_the_screen(job, problem, tmp_path):
 
 
 def _cmaes_strategy(job, theta):
-    from tuning._cmaes import _strategy
+    from jaxlos.tuning._cmaes import _strategy
 
     return _strategy(job, theta)

@@ -10,8 +10,7 @@ import pytest
 import tomli_w
 from _tuning_job import JOB
 
-import tuning
-from jaxlos import ConfigError
+from jaxlos import ConfigError, tuning
 
 TWO_AXIS = {"config": "two_axis.toml", "train": {"plant.inertia_scale": [0.9, 1.1]}}
 BOUNDS = {"lower": 2.0, "upper": 2000.0}

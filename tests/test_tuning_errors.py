@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 import tomli_w
 from _tuning_job import JOB
+from jaxlos.tuning import _checkpoint
+from jaxlos.tuning._tune import tune
 
-import tuning
-from jaxlos import ConfigError, cli
-from tuning import _checkpoint
-from tuning._tune import tune
+from jaxlos import ConfigError, cli, tuning
 
 # tuning's compiler and jaxlos' simulator refuse to run (conftest)
 pytestmark = pytest.mark.usefixtures("no_tuning_compile")

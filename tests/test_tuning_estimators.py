@@ -9,11 +9,11 @@ import jax
 import numpy as np
 import pytest
 from _tuning_job import write_job
+from jaxlos.tuning._cmaes import _inject_gradient, _strategy, run_cmaes
+from jaxlos.tuning._train import alpha_order, run_grad, zeroth_order
 
 import jaxlos
-import tuning
-from tuning._cmaes import _inject_gradient, _strategy, run_cmaes
-from tuning._train import alpha_order, run_grad, zeroth_order
+from jaxlos import tuning
 
 CENTER = np.array([0.3, -0.2, 0.5])
 
@@ -106,7 +106,7 @@ def test_injected_candidate_lies_along_the_covariance_times_minus_gradient(job):
 def test_cmaes_with_gradient_candidates_ranks_them(job, tmp_path, monkeypatch):
     """Every other generation has a gradient candidate, ranked in the history; pycma
     recognises each one it is told (its archive of injected candidates empties)."""
-    import tuning._cmaes as cm
+    import jaxlos.tuning._cmaes as cm
 
     strategies = []
     make = cm._strategy

@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 import tomli_w
 from _tuning_job import JOB
+from jaxlos.tuning import _report
 
 import jaxlos
-import tuning
-from jaxlos import ConfigError
-from tuning import _report
+from jaxlos import ConfigError, tuning
 
 STRESS_NOISE = {  # Case 2 at ten times the gyro noise
     "name": "noisy",

@@ -1,6 +1,6 @@
 """``jaxlos tune [JOB] [--out DIR] [--resume] [--method grad|cmaes] [--overwrite]``.
 
-Registered through the ``jaxlos.commands`` entry point (jaxlos never imports tuning)."""
+Registered through the ``jaxlos.commands`` entry point (the simulator never imports the tuner)."""
 
 from jaxlos import find_config
 from jaxlos.cli import HelpFormatter
