@@ -319,7 +319,7 @@ def test_damaged_checkpoint_is_refused_and_kept(tmp_path, damage):
     data = path.read_bytes()[:200] if damage is None else damage
     path.write_bytes(data)
     with pytest.raises(jaxlos.ConfigError, match="checkpoint.npz.*kept"):
-        _checkpoint.load(out, job, "grad")
+        _checkpoint.load(out, job, "grad", {})
     assert path.read_bytes() == data
 
 

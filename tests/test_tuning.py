@@ -4,7 +4,9 @@ variants) share their compiled kernels through module fixtures and tuning's own 
 
 import csv
 import json
+import re
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 from _tuning_job import JOB, write_job  # noqa: F401 (JOB: the tiny job, shared)
 from jaxlos.tuning import _checkpoint, _scenarios
+from jaxlos.tuning import _tune as tune_module
 from jaxlos.tuning._cmaes import run_cmaes
 from jaxlos.tuning._report import exact_params
 from jaxlos.tuning._train import run_grad
@@ -206,12 +209,92 @@ def test_resume_gives_the_uninterrupted_result(job, problem, tmp_path, method):
     part = tmp_path / "part"
     with pytest.raises(Interrupt):  # killed after step 3; the last checkpoint is step 2
         run(job, problem, part, progress=False, on_step=_stop_after(3))
-    meta, _ = _checkpoint.load(part, job, method)
+    meta, _ = _checkpoint.load(part, job, method, tune_module.SHAPES[method](job, problem))
     assert meta["step"] == 2
     resumed = run(job, problem, part, resume=True, progress=False)
     np.testing.assert_array_equal(resumed.theta, whole.theta)
     assert _comparable(resumed.history) == _comparable(whole.history)
     assert resumed.variant_steps == whole.variant_steps
+
+
+# What differs between two runs of one job: readings of the run itself (its clock, its
+# kernels' memory, which depends on what the process compiled before) and its folder.
+_CLOCK = ("elapsed_s", "wall_clock_s", "compile_s", "tuning_s", "report_s", "total_s", "out",
+          "timing", "kernel_memory_bytes")  # fmt: skip
+_SECONDS = re.compile(r"\d s\b")  # report.md's lines that give seconds
+
+
+def _without_clock(x):
+    if isinstance(x, dict):
+        return {k: _without_clock(v) for k, v in x.items() if k not in _CLOCK}
+    if isinstance(x, list):
+        return [_without_clock(v) for v in x]
+    return x
+
+
+def _folder(out: Path) -> dict:
+    """Every file a run wrote, its clock readings left out: report.json and history.csv
+    parsed, report.md without its timing lines, figures as present, the rest as bytes."""
+    files = {}
+    for f in sorted(out.iterdir()):
+        if f.name == "report.json":
+            files[f.name] = _without_clock(json.loads(f.read_text()))
+        elif f.name == "history.csv":
+            files[f.name] = _without_clock(list(csv.DictReader(f.open())))
+        elif f.name == "report.md":
+            lines = f.read_text().splitlines()
+            files[f.name] = [line for line in lines if not _SECONDS.search(line)]
+        elif f.suffix == ".png":
+            files[f.name] = f.read_bytes()[:4]
+        elif f.name != _checkpoint.NAME:
+            files[f.name] = f.read_bytes()
+    return files
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["grad", "cmaes"])
+def test_a_resumed_run_writes_what_the_uninterrupted_run_writes(job, tmp_path, method):
+    """Killed after a checkpoint, then resumed (and resumed again once finished): the whole
+    output folder, report included, is the uninterrupted run's."""
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    tuning.tune(job, whole, method=method, progress=False)
+    with pytest.raises(Interrupt):
+        tuning.tune(job, part, method=method, progress=False, on_step=_stop_after(3))
+    assert not (part / "report.json").exists()
+    tuning.tune(job, part, method=method, resume=True, progress=False)
+    assert _folder(part) == _folder(whole)
+    tuning.tune(job, part, method=method, resume=True, progress=False)  # a finished run
+    assert _folder(part) == _folder(whole)
+
+
+def _damage(path: Path, name: str, array):
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    if array is None:
+        del arrays[name]
+    else:
+        arrays[name] = array
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize("method, name, array", [
+    ("grad", "thetas", None), ("grad", "best_theta", np.zeros(5)), ("grad", "opt.1", None),
+    ("cmaes", "es", None), ("cmaes", "best_theta", np.zeros((2, 2))),
+])  # fmt: skip
+def test_a_damaged_checkpoint_is_refused_before_compiling(job, tmp_path, no_tuning_compile,
+                                                          method, name, array):  # fmt: skip
+    out = tmp_path / "run"
+    _checkpoint.save(out, job, method, {"step": 2}, **_checkpoint_arrays(job, method))
+    _damage(out / _checkpoint.NAME, name, array)
+    with pytest.raises(jaxlos.ConfigError, match=rf"checkpoint.npz: key '{name}': expected"):
+        tuning.tune(job, out, method=method, resume=True, progress=False)
+
+
+def _checkpoint_arrays(job, method) -> dict:
+    """Arrays of the shapes a checkpoint of ``method`` holds for ``job``."""
+    problem = tuning.prepare(job)
+    return {name: np.zeros(shape or (3,)) for name, shape in
+            tune_module.SHAPES[method](job, problem).items()}  # fmt: skip
 
 
 def test_cmaes_draws_from_the_job_seed_alone(job, problem, tmp_path):

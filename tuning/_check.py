@@ -40,7 +40,12 @@ class GradientCheck:
         return cos_ok and self.linear is not False
 
     def as_dict(self) -> dict:
-        return dict(asdict(self), informative=self.informative)
+        """As JSON keeps it (step sizes as strings), so that a check is the same record in
+        a run, in its checkpoint and in a resumed run's report."""
+        d = dict(asdict(self), informative=self.informative)
+        for k in ("fd", "cosine"):
+            d[k] = {f"{h:g}": v for h, v in d[k].items()}
+        return d
 
 
 def _cosine(a, b) -> float:
@@ -124,6 +129,7 @@ def describe_dict(d: dict) -> str:
     """`describe` of a check stored as a dict (report.json)."""
     c = GradientCheck(**{k: v for k, v in d.items() if k != "informative"})
     c.cosine = {float(h): v for h, v in c.cosine.items()}
+    c.fd = {float(h): v for h, v in c.fd.items()}
     return describe(c)
 
 

@@ -19,8 +19,9 @@ def save(out, job, method: str, meta: dict, **arrays):
     write_npz(Path(out) / NAME, meta=np.asarray(json.dumps(meta)), **arrays)
 
 
-def load(out, job, method: str):
-    """``(meta, arrays)`` of the checkpoint in ``out``; errors name the file and key."""
+def load(out, job, method: str, shapes: dict):
+    """``(meta, arrays)`` of the checkpoint in ``out``, whose arrays must be those of
+    ``shapes`` (name -> shape, None for any shape); errors name the file and key."""
     path = Path(out) / NAME
     if not path.is_file():
         raise ConfigError(path, "<file>", "a checkpoint to resume (run without --resume first)")
@@ -43,6 +44,14 @@ def load(out, job, method: str):
         )  # fmt: skip
     if meta.get("method") != method:
         raise ConfigError(path, "method", f"a checkpoint of --method {method}", meta.get("method"))
+    for name, shape in shapes.items():
+        want = "an array" if shape is None else f"an array of shape {tuple(shape)}"
+        if name not in arrays:
+            raise ConfigError(path, name, f"{want} (the checkpoint is damaged; --overwrite "
+                              "starts the job again)", "missing")  # fmt: skip
+        if shape is not None and arrays[name].shape != tuple(shape):
+            raise ConfigError(path, name, f"{want} (the checkpoint is damaged; --overwrite "
+                              "starts the job again)", f"shape {arrays[name].shape}")  # fmt: skip
     return meta, arrays
 
 
@@ -50,6 +59,15 @@ def tree_arrays(prefix: str, tree) -> dict:
     """Leaves of a pytree as ``{prefix.i: array}`` (PRNG keys as their key data)."""
     leaves = jax.tree_util.tree_leaves(tree)
     return {f"{prefix}.{i}": np.asarray(_data(x)) for i, x in enumerate(leaves)}
+
+
+def tree_shapes(prefix: str, tree) -> dict:
+    """The names and shapes `tree_arrays` gives ``tree`` (abstract leaves suffice)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {
+        f"{prefix}.{i}": jax.eval_shape(jax.random.key_data, x).shape if _is_key(x) else x.shape
+        for i, x in enumerate(leaves)
+    }
 
 
 def restore_tree(prefix: str, like, arrays: dict):

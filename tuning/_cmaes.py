@@ -89,11 +89,16 @@ def _told_solutions(asked, population) -> list:
     return list(np.where(rounded[:, None], asked, projected))
 
 
+def checkpoint_shapes(job, problem) -> dict:
+    """The arrays of a CMA-ES run's checkpoint and their shapes (pycma's state: any)."""
+    return dict(best_theta=(len(problem.tuned.names),), es=None)
+
+
 def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> Result:
     ev = problem.evaluator("train")
     tuned = problem.tuned
     theta0 = tuned.init_theta()
-    saved = _checkpoint.load(out, job, "cmaes") if resume else None
+    saved = _checkpoint.load(out, job, "cmaes", checkpoint_shapes(job, problem)) if resume else None
     es = None if saved is None else _load_strategy(out, saved[1])  # refused before compiling
 
     exact0 = initial_scores(ev, theta0)

@@ -284,7 +284,7 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
         "train_objective_exact": {INITIAL: result.exact_initial, TUNED: result.exact_final},
         "gradient": {
             "estimator": getattr(result, "estimator", "first"),
-            "checks": _json_checks(getattr(result, "checks", [])),
+            "checks": list(getattr(result, "checks", [])),
             "alphas": [r["alpha"] for r in result.history if "alpha" in r],
         },
     }
@@ -459,17 +459,6 @@ def _diverged(s, n) -> str:
     if s is None or not np.isfinite(s["mean"]):
         return "-"
     return f"{round(s['mean'] * n)} / {n}"
-
-
-def _json_checks(checks) -> list:
-    """Gradient checks with their step sizes as strings (JSON keys)."""
-    out = []
-    for c in checks:
-        c = dict(c)
-        for k in ("fd", "cosine"):
-            c[k] = {f"{h:g}": v for h, v in c[k].items()}
-        out.append(c)
-    return out
 
 
 def _checks_md(g) -> list:

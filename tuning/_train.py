@@ -167,6 +167,18 @@ def alpha_order(ev, job, thetas, factor, key, pairs: int, sigma: float):
     return losses, alphas[:, None] * g1 + (1 - alphas[:, None]) * g0, alphas
 
 
+def checkpoint_shapes(job, problem) -> dict:
+    """The arrays of a gradient run's checkpoint and their shapes (traced, not compiled)."""
+    K, d = job.optimizer.starts, len(problem.tuned.names)
+    opt, _ = make_optimizer(job)
+    thetas = jax.ShapeDtypeStruct((K, d), problem.dtype)
+    return dict(
+        thetas=(K, d), best_theta=(d,), chain_best_theta=(K, d),
+        **_checkpoint.tree_shapes("opt", jax.eval_shape(jax.vmap(opt.init), thetas)),
+        **_checkpoint.tree_shapes("key", jax.eval_shape(jax.random.key, 0)),
+    )  # fmt: skip
+
+
 def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
              check_chaos=False) -> Result:  # fmt: skip
     """Gradient tuning of ``problem`` with ``optimizer.starts`` Adam chains side by side;
@@ -181,7 +193,7 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
     opt, lr_schedule = make_optimizer(job)
     K = job.optimizer.starts
     theta0 = tuned.init_theta()
-    saved = _checkpoint.load(out, job, "grad") if resume else None  # before any compile
+    saved = _checkpoint.load(out, job, "grad", checkpoint_shapes(job, problem)) if resume else None
 
     exact0 = initial_scores(ev, theta0)
     thetas = jnp.asarray(np.repeat(theta0[None], K, axis=0), dtype)

@@ -5,12 +5,11 @@ from pathlib import Path
 
 from jaxlos import MAX_VARIANT_STEPS, MAX_VARIANTS, check_size, claim_out_dir, read_toml, write_json
 
-from . import _checkpoint, _report
-from ._cmaes import run_cmaes
+from . import _checkpoint, _cmaes, _report, _train
 from ._problem import prepare
-from ._train import run_grad
 
-METHODS = {"grad": run_grad, "cmaes": run_cmaes}
+METHODS = {"grad": _train.run_grad, "cmaes": _cmaes.run_cmaes}
+SHAPES = {"grad": _train.checkpoint_shapes, "cmaes": _cmaes.checkpoint_shapes}
 
 
 def default_out(job, method: str) -> Path:
@@ -36,7 +35,8 @@ def tune(job, out=None, method=None, resume=False, overwrite=False, progress=Tru
     check_tune(job, allow_large)  # before any variant is drawn
     problem = prepare(job)
     if resume:
-        _checkpoint.load(out, job, method)  # refuse a foreign checkpoint before compiling
+        # refuse a foreign or damaged checkpoint before compiling
+        _checkpoint.load(out, job, method, SHAPES[method](job, problem))
     with claim_out_dir(out, overwrite=overwrite, resume=resume) as (out, _):
         extra = {"check_chaos": True} if check_gradient and method == "grad" else {}
         return _run(job, problem, method, out, resume, progress, on_step, report, t0, extra)
