@@ -150,12 +150,51 @@ def cmd_simulate(args):
 
     check_simulate(params, path, args.allow_large)
     # the folder is claimed (checked, locked) before anything compiles
+    log_axis = _check_log_args(args, params)
+    # the folder is claimed (checked, locked) before anything compiles
     with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
         results = simulate_all(params, dtype)
-        metrics, _ = _write_run(out, results, params, table.get("name", path.stem))
+        metrics, traces = _write_run(out, results, params, table.get("name", path.stem))
+        if args.log:
+            _write_log(args, next(iter(params.values())), next(iter(traces.values())), log_axis)
     print(metrics_table(metrics))
-    print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png) "
+    log = f", {args.log}" if args.log else ""
+    print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png{log}) "
           f"in {time.perf_counter() - t0:.1f} s")  # fmt: skip
+
+
+def _check_log_args(args, params):
+    """--log's settings, checked before anything compiles; returns the logged axis."""
+    if not args.log:
+        return None
+    from .fit._log import check_log_path
+
+    check_log_path(args.log)
+    if len(params) > 1:
+        raise _config.ConfigError("--log", args.log, "one controller (a log holds one run)")
+    p = next(iter(params.values()))
+    axis = args.log_axis or p.axes[-1]
+    if axis not in p.axes:
+        raise _config.ConfigError("--log-axis", axis, "a simulated axis: " + ", ".join(p.axes))
+    if args.log_every < 1 or p.sim.n_rate % args.log_every:
+        raise _config.ConfigError(
+            "--log-every", str(args.log_every),
+            f"a whole number >= 1 dividing the {p.sim.n_rate} rate-loop samples",
+        )  # fmt: skip
+    return axis
+
+
+def _write_log(args, params, traces, axis):
+    from ._signals import value
+    from .fit._log import DEG, log_columns, write_log
+
+    t = jnp.asarray(traces["time"])
+    base = np.stack(
+        [np.asarray(jax.vmap(lambda tt, s=s: value(s, tt))(t)) for s in
+         (params.base.p, params.base.q, params.base.r)], axis=1,
+    ) * DEG  # fmt: skip
+    cols = log_columns(traces, params.axes.index(axis), base, args.log_every)
+    write_log(args.log, cols, axis)
 
 
 CLAIMS = """\
@@ -273,6 +312,12 @@ def register_simulate(sub):
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a config value, e.g. --set noise.gyro_std_deg_s=0")  # fmt: skip
     p.add_argument("--float32", action="store_true", help="simulate in float32")
+    p.add_argument("--log", metavar="FILE",
+                   help="also write the run as a measured log (.csv or .npz, docs/logs.md), "
+                   "for jaxlos fit")  # fmt: skip
+    p.add_argument("--log-axis", help="the logged axis (default: pitch)")
+    p.add_argument("--log-every", type=int, default=1,
+                   help="keep every n-th rate-loop sample in the log")  # fmt: skip
     p.add_argument("--allow-large", action="store_true",
                    help="run past the size limits (steps, traces, delay line)")  # fmt: skip
     p.set_defaults(func=cmd_simulate)
