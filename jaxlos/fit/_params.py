@@ -78,7 +78,10 @@ def resolve(table: dict, source, specs) -> tuple:
             probes[1] = math.sqrt(lo * hi)
         loaded = []
         for v in probes:
-            p = params_from_dict(merge(table, {key: float(v)}, source), source)
+            try:
+                p = params_from_dict(merge(table, {key: float(v)}, source), source)
+            except ConfigError as e:
+                raise ConfigError("--param", key, f"bounds the config accepts (at {v:g}: {e})")
             leaves, tree = _flat(p)
             if tree != tree0:
                 raise ConfigError(

@@ -202,25 +202,25 @@ class Problem:
         return np.concatenate([z, self.data.gyro[self.data.starts]])
 
 
-def solve(problem: Problem, starts, max_steps=100, rtol=1e-8, atol=1e-8):
+def solve(problem: Problem, starts, max_steps=100, rtol=1e-8, atol=1e-8, logs=None):
     """Levenberg-Marquardt (optimistix) from each row of ``starts`` (coordinates), all in
     one vmapped call, the Jacobian by forward mode; the Jacobian at each solution comes
-    out of the same compiled call. Returns ``(y, cost, steps, ok, jac)`` per start
-    (cost: half the sum of squared residuals)."""
+    out of the same compiled call. ``logs``: `Problem.arrays` of one log per start
+    (leading axis; logs of the same length, times and windows), else the problem's own
+    log for every start. Returns ``(y, residual, steps, ok, jac)`` per start."""
     import optimistix as optx
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-
     fn = problem.solver_residual()
 
     def one(y0, xs):
         sol = optx.least_squares(
-            fn, solver, y0, args=xs, max_steps=max_steps, throw=False,
-            options={"jac": "fwd"},
-        )  # fmt: skip
+            fn, solver, y0, args=xs, max_steps=max_steps, throw=False, options={"jac": "fwd"}
+        )
         r, jac = problem.residual_jac(sol.value, xs)
         ok = sol.result == optx.RESULTS.successful
         return sol.value, r, sol.stats["num_steps"], ok, jac
 
-    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
-    return run(jnp.asarray(starts), jax.tree_util.tree_map(jnp.asarray, problem.arrays()))
+    xs = problem.arrays() if logs is None else logs
+    run = jax.jit(jax.vmap(one, in_axes=(0, None if logs is None else 0)))
+    return run(jnp.asarray(starts), jax.tree_util.tree_map(jnp.asarray, xs))

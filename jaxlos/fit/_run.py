@@ -90,13 +90,16 @@ def prepare(log_path, config_path, specs, axis=None, window_s=0.5, n_starts=4,
 
 
 def _reference(params, log):
-    """The config's rate reference at the log's samples (deg/s), for the unit check."""
-    import jax
-
-    from .._signals import value
-
+    """The config's rate reference at the log's samples (deg/s), for the unit check;
+    numpy, so that nothing compiles before the log is accepted. None with chirps."""
     sig = params.axis(log.axis).reference
-    return np.asarray(jax.vmap(lambda t: value(sig, t))(log.t)) * _log.DEG
+    if np.size(sig.chirp_amp):
+        return None
+    t = log.t[:, None]
+    s = np.clip((t - sig.step_t0) / sig.step_rise, 0.0, 1.0)
+    value = (sig.const + np.sum(sig.step_amp * s * s * (3 - 2 * s), axis=1)
+             + np.sum(sig.sine_amp * np.sin(2 * np.pi * sig.sine_freq * t + sig.sine_phase), 1))
+    return value * _log.DEG
 
 
 def run(setup: Setup) -> FitResult:
@@ -110,7 +113,6 @@ def run(setup: Setup) -> FitResult:
     )
     wall = time.perf_counter() - t0
     y, r, jac = np.asarray(y), np.asarray(r), np.asarray(jac)
-    p = len(prob.fitted)
     cost = 0.5 * np.sum(r * r, axis=1)
     values_all = np.stack([np.asarray(prob.split(jnp.asarray(row))[0]) for row in y])
     inside = np.all(
@@ -121,10 +123,7 @@ def run(setup: Setup) -> FitResult:
     rank = np.where(finite & inside, cost, np.where(finite, cost + 1e300, np.inf))
     best = int(np.argmin(rank))
     J, res, values = jac[best], r[best], values_all[best]
-    n, m = J.shape
-    sigma2 = float(res @ res) / max(n - m, 1)
-    se_z, corr_z, undetermined = _statistics(J, sigma2, p, [q.key for q in prob.fitted])
-    se = se_z * _params.value_slopes(prob.fitted, values)
+    se, corr_z, undetermined, sigma2 = errors(prob, J, res, values)
     xs = jax.tree_util.tree_map(jnp.asarray, prob.arrays())
     start_sim = np.asarray(jax.jit(prob.simulate)(jnp.asarray(setup.starts[0]), xs))
     gyro = prob.data.gyro
@@ -142,7 +141,17 @@ def run(setup: Setup) -> FitResult:
     )  # fmt: skip
 
 
-def _statistics(J, sigma2, p, keys):
+def errors(problem, J, res, values):
+    """``(se, corr, undetermined, s^2)`` of the fitted config values at a solution: its
+    Jacobian ``J`` (coordinates), residuals ``res`` and values."""
+    n, m = J.shape
+    sigma2 = float(res @ res) / max(n - m, 1)
+    keys = [q.key for q in problem.fitted]
+    se_z, corr, undetermined = statistics(J, sigma2, len(keys), keys)
+    return se_z * _params.value_slopes(problem.fitted, values), corr, undetermined, sigma2
+
+
+def statistics(J, sigma2, p, keys):
     """Standard errors and correlations of the first ``p`` coordinates from ``cov = s^2
     (J^T J)^-1``, and the groups of keys along near-singular directions of J^T J (the
     windows' rates are part of J: the fitted keys' errors include their uncertainty)."""
