@@ -103,6 +103,8 @@ def test_standard_errors_honest(case, seed_fits):
         for v, se, _, _ in fits
     ])  # fmt: skip
     covered = np.mean(np.abs(z) <= 2)
+    print(f"2-sigma coverage {covered:.3f} of {z.size}; mean z^2 {np.mean(z**2):.3f}; "
+          f"per key {np.mean(np.abs(z) <= 2, axis=0)}")  # fmt: skip
     # 60 intervals: 95% +- 2.8% (one binomial sd); 85% is 3.5 sd below
     assert covered >= 0.85, (covered, z)
     assert 0.4 < np.mean(z**2) < 2.0, np.mean(z**2)

@@ -81,7 +81,8 @@ def resolve(table: dict, source, specs) -> tuple:
             try:
                 p = params_from_dict(merge(table, {key: float(v)}, source), source)
             except ConfigError as e:
-                raise ConfigError("--param", key, f"bounds the config accepts (at {v:g}: {e})")
+                expected = f"bounds the config accepts (at {v:g}: {e})"
+                raise ConfigError("--param", key, expected) from None
             leaves, tree = _flat(p)
             if tree != tree0:
                 raise ConfigError(

@@ -51,8 +51,10 @@ def register(sub):
     p.add_argument("--window-s", type=float, default=0.5,
                    help="multiple-shooting window: the rate restarts (fitted) every this many "
                    "seconds; 0: one window")  # fmt: skip
-    p.add_argument("--starts", type=int, default=4,
-                   help="starts (the config's values, then random in the bounds), batched")
+    p.add_argument("--starts", type=int, default=1,
+                   help="starts: the config's values, then random in the bounds, all in one "
+                   "batched call (each costs about a start's run time; far starts may need "
+                   "more --max-steps)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     p.add_argument("--max-steps", type=int, default=100, help="Levenberg-Marquardt steps")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
