@@ -50,6 +50,7 @@ from ._params import cast as cast
 from ._params import with_values as with_values
 from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
+from ._sensitivity import sensitivity as sensitivity
 from ._signals import Signal as Signal
 from ._sizes import MAX_VARIANT_STEPS as MAX_VARIANT_STEPS
 from ._sizes import MAX_VARIANTS as MAX_VARIANTS
