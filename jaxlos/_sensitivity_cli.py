@@ -34,7 +34,7 @@ def cmd_sensitivity(args):
     import jax.numpy as jnp
 
     from . import _io, _sensitivity, _sensitivity_report
-    from ._config import read_toml
+    from ._config import ConfigError, read_toml
     from ._resources import find_config
     from ._variants import draw_values
     from .commands import parse_set
@@ -43,6 +43,8 @@ def cmd_sensitivity(args):
     path = find_config(args.config)
     table = read_toml(path)
     draws = _draws(args.draw)
+    if draws and args.samples < 1:
+        raise ConfigError("--samples", "--samples", "at least one variant", args.samples)
     variants = draw_values(draws, args.samples, args.seed, "--draw") if draws else None
     plan = _sensitivity.prepare(
         table, metrics=_list(args.metrics) or _sensitivity.DEFAULT_METRICS,

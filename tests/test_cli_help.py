@@ -7,7 +7,7 @@ import pytest
 from jaxlos import cli
 
 
-@pytest.mark.parametrize("command", ["simulate", "reproduce", "sweep", "tune"])
+@pytest.mark.parametrize("command", ["simulate", "reproduce", "sweep", "tune", "sensitivity"])
 def test_help_says_each_default_once(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.run([command, "--help"])
