@@ -82,8 +82,9 @@ def _get(table, key, default=None):
 def _matrix_entry(key):
     """``(name, i, j)`` for an inertia entry key ``plant.<name>.i.j``, else None."""
     parts = key.split(".")
+    ijs = ("0", "1", "2")
     if len(parts) == 4 and parts[0] == "plant" and parts[1] in _MATRICES:
-        if parts[2] in "012" and parts[3] in "012" and parts[2] and parts[3]:
+        if parts[2] in ijs and parts[3] in ijs:
             return parts[1], int(parts[2]), int(parts[3])
     return None
 
