@@ -493,7 +493,8 @@ def run(plan: Plan, dtype=None) -> SensitivityResult:
     V, N, rows = len(tables), len(chosen), plan.rows
     dtype = dtype or jnp.asarray(0.0).dtype
     cast = _caster(dtype)
-    batch = cast(_stack(rows))
+    loaded = _stack(rows)  # float64: the directions are differences of these, cast after
+    batch = cast(loaded)
     if check == "smoothed":
         batch = _smoothed(batch, {s: plan.width_factor * w for s, w in widths.items()}, dtype)
     n_dev = jax.local_device_count()
@@ -519,13 +520,14 @@ def run(plan: Plan, dtype=None) -> SensitivityResult:
     # the direction of parameter i (from its two loads).
     def rows_of(offset):
         idx = (base_idx[:, None] + offset + 2 * np.arange(N)[None, :]).ravel()
-        return jax.tree_util.tree_map(lambda x: x[idx], batch)
+        return jax.tree_util.tree_map(lambda x: x[idx], loaded)
 
     plus, minus = rows_of(1), rows_of(2)
     scale = 1.0 / (2.0 * math.sinh(step))
     tangents = jax.tree_util.tree_map(
         lambda a, b: (a - b) * scale if np.issubdtype(a.dtype, np.floating) else np.zeros_like(a),
         plus, minus)  # fmt: skip
+    tangents = cast(tangents)
     primal = jax.tree_util.tree_map(lambda x: np.repeat(x[base_idx], N, axis=0), batch)
     primal = _smoothed(primal, {s: np.repeat(w, N) for s, w in widths.items()}, dtype)
     tangents = _smoothed(tangents, dict.fromkeys(SITES, 0.0), dtype)  # widths stay fixed

@@ -196,7 +196,7 @@ def test_case1_forward_agrees_with_the_exact_model_at_the_top(case1):
         assert np.all(np.abs(case1.forward[top, j]) > 0.3)
 
 
-def test_case1_forward_is_the_derivative_of_the_smoothed_model(case1):
+def test_case1_forward_is_the_derivative_of_the_smoothed_model(case1, x64):
     """Central differences of the smoothed model itself (same widths) match the forward
     pass within 1% (+0.01): the pass differentiates the model it claims to. The yaw
     slew's start at t0 = 1 s, the horizon's end, is the one exception: moved earlier
@@ -207,6 +207,8 @@ def test_case1_forward_is_the_derivative_of_the_smoothed_model(case1):
     assert smooth.keys == case1.keys
     t0 = smooth.keys.index("yaw.prescribed_rate_deg_s.steps.0.t0")
     rest = [i for i in range(len(smooth.keys)) if i != t0]
-    np.testing.assert_allclose(smooth.forward, case1.forward, rtol=1e-9, atol=1e-12)
+    # the same pass again (its directions from loads at another step): float32 rounds
+    np.testing.assert_allclose(smooth.forward, case1.forward, rtol=1e-9 if x64 else 1e-4,
+                               atol=1e-12 if x64 else 1e-6)  # fmt: skip
     np.testing.assert_allclose(smooth.fd[rest], smooth.forward[rest], rtol=1e-2, atol=1e-2)
     assert np.all(smooth.forward[t0] == 0.0) and smooth.disagree[t0].any()
