@@ -3,11 +3,12 @@ configs/calibration.toml with J +20% and viscous friction x3, gyro noise on), fi
 ``jaxlos fit`` in a fresh process from the nominal values, compile included. Target: at
 most 60 s on 2 cores. Also the measurements that chose the formulation.
 
-    python benchmarks/bench_fit.py [budget] [chaos] [windows] [--out DIR]
+    python benchmarks/bench_fit.py [budget] [chaos] [windows] [sampling] [--out DIR]
 
 - budget: the command's wall time from start to written files, --starts 1 and 4.
 - chaos: how far a relative change of 1e-6 in the inertia moves the rate, closed loop
   (the whole simulator) against the open-loop current replay the fit uses.
+- sampling: the friction bias of a log whose current loop runs faster than its samples.
 - windows: the fitted values and standard errors for one window (single shooting) and
   multiple-shooting windows of 0.5 s and 0.1 s.
 
@@ -122,6 +123,24 @@ def windows(out: Path, log: Path):
         print(f"| {w} s ({d['windows']}) | " + " | ".join(cells) + f" | {wall:.1f} |")
 
 
+def sampling(out: Path):
+    """The bias a current loop faster than the log leaves: noise-free logs of a 20 kHz
+    and a 10 kHz current loop (rate loop 10 kHz both), inertia and friction fitted."""
+    print("| current loop | inertia_scale (true 1.2) | friction (true 2.2209e-4) | bias |")
+    print("|---|---|---|---|")
+    for hz in (20000, 10000):
+        sets = [a for k, v in TRUTH.items() for a in ("--set", f"{k}={v!r}")]
+        sets += ["--set", "noise.gyro_std_deg_s=0", "--set", f"sim.current_loop_hz={hz}"]
+        log = out / f"log_{hz}.csv"
+        jaxlos("simulate", str(CONFIG), "--out", str(out / f"sim_{hz}"), "--overwrite",
+               "--log", str(log), *sets)  # fmt: skip
+        _, d = fit(log, out / f"fit_{hz}", "--set", f"sim.current_loop_hz={hz}",
+                   params=PARAMS[:2])  # fmt: skip
+        j, b = (p["value"] for p in d["params"])
+        bias = 100 * (b / TRUTH["pitch.friction"] - 1)
+        print(f"| {hz / 1000:g} kHz | {j:.6g} | {b:.5g} | {bias:+.1f}% |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="*", default=["budget"])
@@ -133,8 +152,9 @@ def main(argv=None):
         print(f"truth: {TRUTH}; log {log}")
         for what in args.what:
             print(f"\n## {what}\n")
-            {"budget": lambda: budget(out, log), "chaos": chaos,
-             "windows": lambda: windows(out, log)}[what]()  # fmt: skip
+            run = {"budget": lambda: budget(out, log), "chaos": chaos,
+                   "windows": lambda: windows(out, log), "sampling": lambda: sampling(out)}
+            run[what]()
 
 
 if __name__ == "__main__":
