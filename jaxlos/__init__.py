@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from . import controllers as controllers
+from . import fit as fit
 from . import sweep as sweep
 from ._config import ConfigError as ConfigError
 from ._config import ConfigReader as ConfigReader

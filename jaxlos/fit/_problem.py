@@ -202,15 +202,19 @@ class Problem:
         return np.concatenate([z, self.data.gyro[self.data.starts]])
 
 
-def solve(problem: Problem, starts, max_steps=100, rtol=1e-8, atol=1e-8, logs=None):
+def solve(problem: Problem, starts, max_steps=100, rtol=None, atol=None, logs=None):
     """Levenberg-Marquardt (optimistix) from each row of ``starts`` (coordinates), all in
     one vmapped call, the Jacobian by forward mode; the Jacobian at each solution comes
     out of the same compiled call. ``logs``: `Problem.arrays` of one log per start
     (leading axis; logs of the same length, times and windows), else the problem's own
-    log for every start. Returns ``(y, residual, steps, ok, jac)`` per start."""
+    log for every start. Tolerances: 1e-8 in float64, 1e-5 in float32. Returns ``(y,
+    residual, steps, ok, jac)`` per start."""
     import optimistix as optx
 
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    # Tolerances the precision can reach (float32 stops short of 1e-8 and would report
+    # every start unconverged).
+    tol = 1e-8 if jnp.result_type(float) == jnp.float64 else 1e-5
+    solver = optx.LevenbergMarquardt(rtol=rtol or tol, atol=atol or tol)
     fn = problem.solver_residual()
 
     def one(y0, xs):
