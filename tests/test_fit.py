@@ -213,7 +213,7 @@ def test_good_log_accepted_and_round_trips(tmp_path):
         assert log.axis == "pitch" and log.dt == pytest.approx(1e-4)
         for k, v in c.items():
             np.testing.assert_allclose(log.columns[k], v, rtol=1e-11, atol=1e-14)
-    setup = _setup(tmp_path / "log.csv", ["plant.inertia_scale=0.5:2"])
+    setup = _setup(tmp_path / "log.csv", ["plant.inertia_scale=0.5:2"], n_starts=4)
     assert setup.problem.n_windows == 1 and len(setup.starts) == 4
 
 

@@ -48,7 +48,7 @@ class FitResult:
     timing: dict = field(default_factory=dict)
 
 
-def prepare(log_path, config_path, specs, axis=None, window_s=0.5, n_starts=4,
+def prepare(log_path, config_path, specs, axis=None, window_s=0.5, n_starts=1,
             overrides=None, seed=0, max_steps=100) -> Setup:  # fmt: skip
     """Read and check everything (`ConfigError` naming the file and the key or column)."""
     config_path = Path(config_path)
@@ -112,7 +112,7 @@ def run(setup: Setup) -> FitResult:
         _problem.solve(prob, setup.starts, setup.max_steps)
     )
     wall = time.perf_counter() - t0
-    y, r, jac = np.asarray(y), np.asarray(r), np.asarray(jac)
+    y, r, jac = (np.asarray(a, dtype=np.float64) for a in (y, r, jac))
     cost = 0.5 * np.sum(r * r, axis=1)
     values_all = np.stack([np.asarray(prob.split(jnp.asarray(row))[0]) for row in y])
     inside = np.all(
