@@ -240,3 +240,23 @@ def test_simulate_log_refuses_before_compiling(tmp_path, capsys, compile_log):
                   "--out", str(tmp_path / "o")])  # fmt: skip
     assert rc == 2 and ".csv or .npz" in capsys.readouterr().err
     assert len(compile_log) == 0
+
+
+def test_decimated_log_matches_the_full_rate_one(case, tmp_path):
+    """`simulate --log-every 4` keeps every 4th sample of the full-rate log of the same
+    run, and the fit then takes 4 RK4 steps per log sample (the same compiled simulate
+    as the case's logs: only the seed differs)."""
+    truth, _, logs, _ = case
+    path = tmp_path / "dec.npz"
+    argv = ["simulate", str(CONFIG), "--out", str(tmp_path / "sim"), "--log", str(path),
+            "--log-every", "4", "--set", f"sim.horizon={HORIZON}",
+            "--set", "metrics.steady_start=0.1", "--set", "sim.seed=0"]  # fmt: skip
+    for k, v in truth.items():
+        argv += ["--set", f"{k}={v!r}"]
+    assert cli.run(argv) == 0
+    full, dec = _log.read_log(logs[0]), _log.read_log(path)
+    assert dec.dt == pytest.approx(4e-4)
+    for k, v in full.columns.items():
+        np.testing.assert_allclose(dec.columns[k], v[::4], rtol=1e-10, atol=1e-12)
+    setup = _setup(path, ["plant.inertia_scale=0.5:2"])
+    assert setup.problem.data.substeps == 4 and len(setup.problem.data.t) == len(full) // 4
