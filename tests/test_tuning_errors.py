@@ -142,7 +142,7 @@ def test_resume_with_a_cmaes_checkpoint_without_pycma_state(tmp_path):
     # the leaves of an older strategy's state tree, without the pickled pycma strategy
     old_state = {"es.0": np.zeros(2)}
     _checkpoint.save(out, job, "cmaes", {"step": 1}, best_theta=np.zeros(2), **old_state)
-    with pytest.raises(ConfigError, match="pycma") as info:
+    with pytest.raises(ConfigError, match="'es': expected an array.*missing") as info:
         tune(job, out, method="cmaes", resume=True, progress=False)
     assert info.value.key == "es" and "checkpoint.npz" in str(info.value)
 
