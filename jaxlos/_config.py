@@ -228,6 +228,7 @@ def _axis(r: _Reader, name, motor: Motor, default_ref) -> Axis:
 
 def params_from_dict(table: dict, source="<dict>") -> Params:
     """Build `Params` from a parsed config table (see `configs/` for the keys)."""
+    check_depth(table, source)
     root = _Reader(source, table)
     root.raw("name"), root.raw("description")
 
@@ -318,21 +319,85 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
         delay=delay, gyro_noise=bool(np.any(gyro_std > 0)), anti_windup=anti_windup,
         circular_voltage_limit=circular,
     )  # fmt: skip
+    _check_frequencies(source, base, pitch, yaw, current_hz, rate_hz)
     return Params(sim=sim, plant=plant, base=base, pitch=pitch, yaw=yaw, smoothing=smoothing)
 
 
+def _check_frequencies(source, base, pitch, yaw, current_hz, rate_hz):
+    """Sine and chirp frequencies: refused above the current loop's Nyquist frequency (the
+    plant is stepped at that rate and would see an alias, 20000.5 Hz acting as 0.5 Hz);
+    a warning above the rate loop's, whose samples see them aliased."""
+    signals = {f"base.{c}_deg_s": getattr(base, c) for c in "pqr"}
+    for name, axis in (("pitch", pitch), ("yaw", yaw)):
+        signals.update({f"{name}.reference_deg_s": axis.reference, f"{name}.load_torque":
+                        axis.load, f"{name}.prescribed_rate_deg_s": axis.prescribed_rate})
+    for name, sig in signals.items():
+        terms = [("sines.{}.freq_hz", sig.sine_freq), ("chirps.{}.f0_hz", sig.chirp_f0),
+                 ("chirps.{}.f1_hz", sig.chirp_f1)]  # fmt: skip
+        for key, freqs in terms:
+            freqs = np.asarray(freqs)
+            for i in range(freqs.shape[-1]):
+                f = float(np.max(freqs[..., i]))
+                where = f"{name}.{key.format(i)}"
+                if f > current_hz / 2:
+                    raise ConfigError(
+                        source, where, f"a frequency up to the current loop's Nyquist "
+                        f"frequency, {current_hz / 2:g} Hz (sim.current_loop_hz / 2)", f,
+                    )  # fmt: skip
+                if f > rate_hz / 2:
+                    warnings.warn(
+                        f"{source}: key '{where}': {f:g} Hz is above the rate loop's Nyquist "
+                        f"frequency ({rate_hz / 2:g} Hz): its samples see an alias; accepted "
+                        "as given", stacklevel=3,
+                    )  # fmt: skip
+
+
+# Tables and lists inside one another: a real config nests five levels; thousands would
+# overflow Python's stack in the parser or in `merge`.
+MAX_DEPTH = 64
+
+
 def read_toml(path) -> dict:
-    """Parse a TOML file; a missing file or bad TOML is a `ConfigError` naming it."""
+    """Parse a TOML file; a missing file, bad TOML or one nested past `MAX_DEPTH` is a
+    `ConfigError` naming it."""
     path = Path(path)
+    deep = f"TOML nested at most {MAX_DEPTH} tables or lists deep"
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            table = tomllib.load(f)
+    except RecursionError:
+        raise ConfigError(path, "<file>", deep) from None
     except FileNotFoundError:
         raise ConfigError(path, "<file>", "an existing TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "<file>", f"valid TOML ({e})") from None
     except (UnicodeDecodeError, IsADirectoryError) as e:
         raise ConfigError(path, "<file>", f"a readable TOML file ({e})") from None
+    check_depth(table, path)
+    return table
+
+
+def check_depth(table, source):
+    """A table nested past `MAX_DEPTH` (from a file or from Python) is a `ConfigError`:
+    copying or printing it would overflow the stack."""
+    key = too_deep(table)
+    if key is not None:
+        raise ConfigError(source, key, f"TOML nested at most {MAX_DEPTH} tables or lists deep")
+
+
+def too_deep(value, limit=MAX_DEPTH):
+    """The dotted key of the first value nested past ``limit`` levels, else None (walked
+    without recursion: the point is a value too deep for it)."""
+    stack = [(value, 0, "")] if isinstance(value, (dict, list)) else []
+    while stack:
+        node, depth, key = stack.pop()
+        if depth > limit:
+            return key if len(key) <= 60 else key[:60] + "..."
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            if isinstance(v, (dict, list)):
+                stack.append((v, depth + 1, f"{key}.{k}" if key else str(k)))
+    return None
 
 
 def split_key(key, source="<overrides>", where=None) -> list:
@@ -401,6 +466,8 @@ def merge(table: dict, overrides: dict, source="<overrides>") -> dict:
     of ``table``.
 
     Neither input is modified, nor shares a list or table with the result."""
+    check_depth(table, source)
+    check_depth(overrides, source)
     out = copy.deepcopy(table)
     for key, value in overrides.items():
         set_key(out, key, copy.deepcopy(value), source, merge_tables=True)
