@@ -83,16 +83,29 @@ def check_delay(params, source):
         )  # fmt: skip
 
 
-def check_simulate(params: dict, source, allow_large=False):
-    """``jaxlos simulate``: steps, traces and delay line of each controller's run."""
+def steps_key(params, limit) -> str:
+    """The key to change for too many current-loop steps: ``sim.substeps`` where the run
+    would fit with one substep, else ``sim.horizon``."""
+    sim = params.sim
+    if sim.substeps > 1 and steps_of(params) / sim.substeps <= limit:
+        return "sim.substeps"
+    return "sim.horizon"
+
+
+def check_simulate(params: dict, source, allow_large=False, repeats=1):
+    """``jaxlos simulate`` (and ``reproduce``): the steps of all runs together (each
+    controller's, ``repeats`` times), the traces of one run per controller held at once
+    (on the device and as the host copy written out), and each delay line."""
+    limit = MAX_SIMULATE_STEPS / (len(params) * repeats)  # per run
     for p in params.values():
         check_delay(p, source)
-        check_size(source, "sim.horizon", "current-loop steps", steps_of(p), MAX_SIMULATE_STEPS,
-              allow_large)  # fmt: skip
+        check_size(source, steps_key(p, limit), "current-loop steps", steps_of(p) * len(params)
+                   * repeats, MAX_SIMULATE_STEPS, allow_large)  # fmt: skip
         check_size(source, "sim.delay_samples", "GB of delay line", gb(delay_bytes(p)),
               gb(MAX_BYTES), allow_large)  # fmt: skip
-        check_size(source, "sim.horizon", "GB of traces", gb(trace_bytes(p)), gb(MAX_BYTES),
-              allow_large)  # fmt: skip
+    runs = f"GB of traces ({len(params)} controller(s), device and host copies)"
+    traces = 2 * sum(trace_bytes(p) for p in params.values())
+    check_size(source, "sim.horizon", runs, gb(traces), gb(MAX_BYTES), allow_large)
 
 
 def grid_count(table: dict) -> tuple:

@@ -23,6 +23,18 @@ class HelpFormatter(argparse.HelpFormatter):
         return text
 
 
+def warn_all_diverged(command: str, diverged: int, total: int, what="run"):
+    """One console line when every run of a command diverged or overflowed: a legal
+    input whose results are all NaN should not pass as a table of numbers."""
+    if total and diverged == total:
+        print(
+            f"jaxlos {command}: warning: every {what} diverged or overflowed ({diverged} of "
+            f"{total}: a rate past metrics.diverge_rate_deg_s, or inf/NaN); its metrics are "
+            "NaN: check the gains, amplitudes and noise levels (float32 overflows past 3.4e38)",
+            file=sys.stderr,
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxlos",

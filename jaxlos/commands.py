@@ -12,13 +12,14 @@ from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
 from ._resources import find_config, shipped_configs
-from .cli import HelpFormatter
+from .cli import HelpFormatter, warn_all_diverged
 from .controllers import CONTROLLERS
 
 CONFIGS = shipped_configs()
 # `reproduce` runs the paper's controllers, whatever else is registered: its claims and
 # figures are the paper's.
 PAPER_CONTROLLERS = ("pid", "smc", "ftc", "sosmc_ftdo")
+REPRODUCE_SETS = ("pitch.controller", "yaw.controller")  # keys reproduce chooses itself
 
 
 def parse_set(items, source="--set"):
@@ -28,10 +29,15 @@ def parse_set(items, source="--set"):
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise _config.ConfigError(source, item, "KEY=VALUE")
+        deep = f"a value nested at most {_config.MAX_DEPTH} tables or lists deep"
         try:
             out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
             out[key.strip()] = value  # a bare word: a string
+        except RecursionError:
+            raise _config.ConfigError(source, key.strip(), deep) from None
+        if _config.too_deep(out[key.strip()]) is not None:
+            raise _config.ConfigError(source, key.strip(), deep)
     return out
 
 
@@ -100,6 +106,14 @@ def _floats(metrics):
     }
 
 
+def _diverged(results: dict) -> int:
+    """How many runs diverged on some axis."""
+    return sum(
+        any(bool(np.any(np.asarray(m["diverged"]))) for m in r.metrics.values())
+        for r in results.values()
+    )
+
+
 def _write_run(out, results, params, title):
     for old in [*out.glob("rate_*.png"), *out.glob("iq_*.png"), *out.glob("dhat_*.png")]:
         old.unlink()  # --overwrite: no figure of an earlier run beside these metrics
@@ -154,6 +168,7 @@ def cmd_simulate(args):
         results = simulate_all(params, dtype)
         metrics, _ = _write_run(out, results, params, table.get("name", path.stem))
     print(metrics_table(metrics))
+    warn_all_diverged("simulate", _diverged(results), len(results))
     print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png) "
           f"in {time.perf_counter() - t0:.1f} s")  # fmt: skip
 
@@ -199,10 +214,23 @@ def cmd_reproduce(args):
     out = Path(args.out)
     cases = {"case1": CONFIGS / "case1.toml", "case2": CONFIGS / "case2.toml"}
     overrides = parse_set(args.set)
+    for key in REPRODUCE_SETS:  # reproduce sets these itself: a --set would be ignored
+        if key in overrides:
+            raise _config.ConfigError(
+                "--set", key, "a key that reproduce leaves to the configs (it runs the "
+                f"paper's four controllers: {', '.join(PAPER_CONTROLLERS)})", overrides[key],
+            )  # fmt: skip
+    from ._sizes import check_simulate
+
     for path in cases.values():  # validate before anything compiles
-        for c in PAPER_CONTROLLERS:
-            _config.load_config(path, dict(overrides, **{"pitch.controller": c}))
-    out = _io.prepare_out_dir(out, overwrite=args.overwrite)
+        params = load_controllers(path, PAPER_CONTROLLERS, overrides)
+        # each case runs its four controllers twice (noisy, noise-free), then one again
+        check_simulate(params, path, args.allow_large, repeats=2.25)
+    with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
+        _reproduce(out, cases, overrides)
+
+
+def _reproduce(out, cases, overrides):
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}
@@ -211,6 +239,7 @@ def cmd_reproduce(args):
         sub = out / case
         sub.mkdir(exist_ok=True)
         metrics, traces = _write_run(sub, results, params, f"Paper {case}")
+        warn_all_diverged("reproduce", _diverged(results), len(results), f"run of {case}")
         all_metrics[case] = metrics
         fd, fr, fi = figs[case]
         steady = float(params["pid"].sim.steady_start)
@@ -286,5 +315,8 @@ def register_reproduce(sub):
     p.add_argument("--out", default="runs/reproduce", help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace files in an existing --out")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a value of both cases' configs")  # fmt: skip
+                   help="override a value of both cases' configs (not the controllers: "
+                   "reproduce runs the paper's four)")  # fmt: skip
+    p.add_argument("--allow-large", action="store_true",
+                   help="run past the size limits (steps, traces, delay line)")  # fmt: skip
     p.set_defaults(func=cmd_reproduce)

@@ -95,9 +95,14 @@ def parse_freqs(text, source="--freqs") -> np.ndarray:
             lo, hi, n = float(lo), float(hi), float(n)
             if n != int(n) or n < 1 or not (0 < lo <= hi) or (n > 1 and lo == hi):
                 raise ValueError
+            if n > _sizes.MAX_VARIANTS:  # each frequency is a variant: before allocating
+                raise ConfigError(source, "--freqs", f"at most {_sizes.MAX_VARIANTS:.3g} "
+                                  "frequencies (LO:HI:N with a smaller N)", text)  # fmt: skip
             freqs = np.geomspace(lo, hi, int(n))
         else:
             freqs = np.asarray([float(f) for f in text.split(",") if f.strip()])
+    except ConfigError:
+        raise
     except ValueError:
         raise ConfigError(source, "--freqs", expected, text) from None
     if len(freqs) == 0:
@@ -186,6 +191,9 @@ def plan(config, input="base", axis="pitch", base_axis=None, controllers=(None,)
     for c in controllers:
         if c is not None and c not in CONTROLLERS:
             raise ConfigError(source, "--controller", "one of " + ", ".join(CONTROLLERS), c)
+    n_var = len(freqs) * len(amps) * len(controllers)
+    _sizes.check_size(source, "--freqs", "variants (frequencies x amplitudes x controllers)",
+                      n_var, _sizes.MAX_VARIANTS, allow_large)  # fmt: skip
     params = params_from_dict(table, source)  # the config itself is valid
     if axis not in params.axes:
         raise ConfigError(

@@ -4,7 +4,7 @@
 from pathlib import Path
 
 from .._resources import find_config
-from ..cli import HelpFormatter
+from ..cli import HelpFormatter, warn_all_diverged
 from ..controllers import CONTROLLERS
 
 
@@ -41,6 +41,8 @@ def cmd_freqresp(args):
 
     print(markdown(r.plan, r.derived, r.summary))
     s = r.summary
+    bad = r.table["diverged"]
+    warn_all_diverged("freqresp", int(bad.sum()), len(bad), "variant")
     print(
         f"{s['variants']} variants, horizon {s['horizon_s']:.3g} s, in {s['wall_s']:.1f} s "
         f"(compile {s['compile_s']:.1f} s, run {s['run_s']:.1f} s, {s['groups']} compiled "
