@@ -12,6 +12,10 @@ other one within its heartbeat timeout; ``--resume`` then runs only the missing 
 with any number of processes.
 """
 
+import math
+import socket
+import time
+
 import jax
 
 from .._config import ConfigError
@@ -24,27 +28,127 @@ class ProcessError(ValueError):
 
 
 def initialize(coordinator: str, processes: int, process_id: int, heartbeat_s: int = 100,
-               timeout_s: int = 300):  # fmt: skip
+               timeout_s: float = 300):  # fmt: skip
     """Join the run of ``processes`` processes as ``process_id`` (before anything else
-    uses JAX); ``coordinator`` is ``host:port`` of process 0. A process silent for
-    ``heartbeat_s`` seconds counts as dead, and the coordinator stops the others; all
-    must have joined within ``timeout_s``."""
+    uses JAX); ``coordinator`` is ``host:port`` of process 0. All must have joined within
+    ``timeout_s`` (else a `ProcessError` naming those that did not, nothing written); a
+    process silent for ``heartbeat_s`` seconds after that counts as dead, and the
+    coordinator stops the others."""
     if not (isinstance(processes, int) and processes >= 1):
         raise ConfigError("--processes", "--processes", "a number of processes >= 1", processes)
     if not (isinstance(heartbeat_s, int) and heartbeat_s >= 1):
         raise ConfigError("--heartbeat-timeout", "--heartbeat-timeout", "seconds >= 1",
                           heartbeat_s)  # fmt: skip
+    if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s < math.inf):
+        raise ConfigError("--join-timeout", "--join-timeout", "seconds > 0", timeout_s)
     if not 0 <= process_id < processes:
         raise ConfigError(
             "--process-id", "--process-id", f"a process id in [0, {processes})", process_id
         )
     host, _, port = coordinator.rpartition(":")
-    if not host or not port.isdigit():
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError("--coordinator", "--coordinator", "host:port", coordinator)
+    if processes > 1:
+        join(host.strip("[]"), int(port), processes, process_id, timeout_s)
     jax.distributed.initialize(
         coordinator_address=coordinator, num_processes=processes, process_id=process_id,
-        initialization_timeout=timeout_s, heartbeat_timeout_seconds=heartbeat_s,
+        initialization_timeout=max(math.ceil(timeout_s), 30), heartbeat_timeout_seconds=heartbeat_s,
     )  # fmt: skip
+
+
+def join(host: str, port: int, processes: int, process_id: int, timeout_s: float):
+    """Meet every process within ``timeout_s`` before `jax.distributed.initialize`, whose
+    own timeout ends the process with a C++ abort and names nobody. Process 0 listens on
+    the coordinator's port until each other process has sent its id, then tells them to
+    go; each closes first (so the port is free again at once for JAX's coordinator)."""
+    deadline = time.monotonic() + timeout_s
+    where = f"coordinator {host}:{port}"
+    if process_id == 0:
+        _gather(port, processes, deadline, where, timeout_s)
+    else:
+        _report(host, port, processes, process_id, deadline, where, timeout_s)
+
+
+def _line(conn, deadline) -> str:
+    """One line from ``conn`` ("" if it closed or the deadline passed first)."""
+    data = b""
+    while not data.endswith(b"\n") and time.monotonic() < deadline:
+        conn.settimeout(min(POLL_S, max(deadline - time.monotonic(), 0.01)))
+        try:
+            chunk = conn.recv(256)
+        except TimeoutError:
+            continue
+        if not chunk:
+            break
+        data += chunk
+    return data.decode(errors="replace").strip()
+
+
+def _gather(port, processes, deadline, where, timeout_s):
+    family = socket.AF_INET6 if socket.has_dualstack_ipv6() else socket.AF_INET
+    try:
+        server = socket.create_server(("", port), family=family,
+                                      dualstack_ipv6=family == socket.AF_INET6)  # fmt: skip
+    except OSError as e:
+        raise ProcessError(f"--coordinator: cannot listen on port {port} ({e.strerror})") from None
+    joined = {}
+    try:
+        server.settimeout(POLL_S)
+        while len(joined) < processes - 1:
+            if time.monotonic() >= deadline:
+                missing = [q for q in range(1, processes) if q not in joined]
+                raise ProcessError(
+                    f"--join-timeout: process(es) {', '.join(map(str, missing))} of "
+                    f"{processes} never joined within {timeout_s:g} s ({where}); nothing was "
+                    "written: start every process with the same --processes and "
+                    "--coordinator, or allow longer with --join-timeout"
+                )
+            try:
+                conn, _ = server.accept()
+            except TimeoutError:
+                continue
+            words = _line(conn, min(deadline, time.monotonic() + 5)).split()
+            q = int(words[0]) if len(words) == 2 and words[0].isdigit() else None
+            if q is None or words[1] != str(processes) or q in joined or not 0 < q < processes:
+                why = f"process 0 expects ids 1..{processes - 1} of --processes {processes}"
+                conn.sendall(f"error: {why}, got {' '.join(words) or 'nothing'}\n".encode())
+                conn.close()
+                continue
+            joined[q] = conn
+        for conn in joined.values():
+            conn.sendall(b"go\n")
+        for conn in joined.values():
+            _line(conn, time.monotonic() + 5)  # until it closes its end
+    finally:
+        for conn in joined.values():
+            conn.close()
+        server.close()
+
+
+def _report(host, port, processes, process_id, deadline, where, timeout_s):
+    said = None
+    while time.monotonic() < deadline:
+        try:
+            conn = socket.create_connection((host, port), timeout=POLL_S)
+        except OSError:  # process 0 not listening yet
+            time.sleep(POLL_S)
+            continue
+        with conn:
+            conn.sendall(f"{process_id} {processes}\n".encode())
+            said = _line(conn, deadline)
+        if said == "go":
+            return
+        if said.startswith("error: "):
+            raise ProcessError(f"--process-id: {said[7:]} ({where})")
+        break  # closed without a word: process 0 gave up waiting
+    if said is None:
+        why = f"process 0 never answered within {timeout_s:g} s"
+    else:
+        why = f"process 0 answered, but not every process joined within {timeout_s:g} s"
+    raise ProcessError(
+        f"--join-timeout: {why} ({where}); nothing was written: start every process with "
+        "the same --processes and --coordinator, or allow longer with --join-timeout"
+    )
 
 
 def _client():

@@ -34,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._config import ConfigError, _Reader, merge, read_toml, split_key
+from .._config import ConfigError, _Reader, check_depth, merge, read_toml, split_key
 from .._metrics import METRICS
+from .._resources import find_config
 from .._sizes import check_sweep_count
 from .._variants import parse_draw
 from ..controllers import CONTROLLERS
@@ -139,6 +140,7 @@ def load_spec(path, overrides: dict | None = None, allow_large=False) -> "SweepS
 def spec_from_dict(table: dict, source="<dict>", base_dir=".", allow_large=False) -> SweepSpec:
     """Check a spec table; ``config`` may be a path (relative to ``base_dir``) or a table.
     Its variant count is checked (`jaxlos._sizes`) before any axis is built."""
+    check_depth(table, source)
     r = _Reader(source, table)
     check_sweep_count(table, source, allow_large)
     name = r.raw("name", Path(source).stem if source != "<dict>" else "sweep")
@@ -148,8 +150,11 @@ def spec_from_dict(table: dict, source="<dict>", base_dir=".", allow_large=False
         config_source, config = "<dict>", copy.deepcopy(cfg)
     elif isinstance(cfg, (str, Path)):
         cpath = Path(base_dir) / cfg
+        if not cpath.is_file() and Path(cfg).name == str(cfg):
+            cpath = find_config(cpath)  # a shipped config by its file name, as `simulate`
         if not cpath.is_file():
-            raise r.error("config", "a scenario TOML file (path relative to the spec)", str(cfg))
+            raise r.error("config", "a scenario TOML file (path relative to the spec, or a "
+                          "shipped config's name)", str(cfg))  # fmt: skip
         config_source, config = str(cpath), read_toml(cpath)
     else:
         raise r.error("config", "a scenario TOML path (relative to the spec) or a table", cfg)

@@ -3,18 +3,25 @@
 import json
 from pathlib import Path
 
+from .._config import ConfigError
 from .._resources import find_config
-from ..cli import HelpFormatter
+from ..cli import HelpFormatter, warn_all_diverged
 
 
 def cmd_sweep(args):
     from ._run import run_sweep
     from ._spec import load_spec
 
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
+    if args.processes is None and args.process_id is not None:
+        raise ConfigError("--process-id", "--process-id", "--processes with it (the number "
+                          "of processes of the run)", args.process_id)  # fmt: skip
     if args.processes is not None:  # before anything starts JAX's backend
         from ._processes import initialize
 
-        initialize(args.coordinator, args.processes, args.process_id, args.heartbeat_timeout)
+        initialize(args.coordinator, args.processes, args.process_id or 0,
+                   args.heartbeat_timeout, args.join_timeout)  # fmt: skip
     overrides = {}
     if args.memory_budget_gb is not None:
         overrides["memory_budget_gb"] = args.memory_budget_gb
@@ -41,6 +48,7 @@ def cmd_sweep(args):
     if s["lock_taken_over_from_pid"]:
         print(f"took over the lock of {out} left by pid {s['lock_taken_over_from_pid']} "
               "(no longer running)")  # fmt: skip
+    warn_all_diverged("sweep", s["diverged"], s["variants"], "variant")
     rate = s["variant_steps_per_s"]
     print(
         f"{s['variants']} variants ({s['diverged']} diverged) in {s['wall_s']:.1f} s "
@@ -92,7 +100,8 @@ def register(sub):
         "all with the same arguments and an --out every one can reach); each runs its "
         "share of the chunks, process 0 writes the files",
     )
-    p.add_argument("--process-id", type=int, default=0, help="this process, 0 .. --processes - 1")
+    p.add_argument("--process-id", type=int,
+                   help="this process, 0 .. --processes - 1 (default: 0)")  # fmt: skip
     p.add_argument(
         "--coordinator",
         default="127.0.0.1:12355",
@@ -103,7 +112,15 @@ def register(sub):
         type=int,
         default=100,
         help="seconds after which a silent process counts as dead and the others stop "
-        "(with --processes; the chunks saved are kept for --resume)",
+        "(with --processes, once all have joined: see --join-timeout; the chunks saved are "
+        "kept for --resume)",
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=300,
+        help="seconds every process waits for all the others to join (with --processes); "
+        "past it, each says which processes never joined and stops, having written nothing",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verbose", action="store_true", help="print the run summary")
