@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _devices, _metrics, _motor, _params, _plant, _signals
 from ._fast import anchor, log_positive, sin_cos
@@ -339,7 +340,104 @@ def _simulate(
 
 
 _STATIC = ("trace_every", "checkpoint", "window")
-simulate = jax.jit(_simulate, static_argnames=_STATIC)
+
+
+def _count(name, value, what, least):
+    """An integer option of `simulate` (a bool is not one), else TypeError / ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected {what}, got {value!r} ({type(value).__name__})")
+    if value < least:
+        raise ValueError(f"{name}: expected {what}, got {value!r}")
+
+
+@functools.lru_cache(maxsize=64)
+def _one_variant_ranks(mode, pitch, yaw, leaves):
+    """The rank of each leaf of one variant of that structure (the default config's), or
+    None where its leaves do not line up with ``leaves`` of the caller's (a user's own
+    pytree with other leaves: left to jax)."""
+    from ._config import params_from_dict  # _config builds Params: import it late
+
+    table = {"sim": {"mode": mode}, "pitch": {"controller": pitch}, "yaw": {"controller": yaw}}
+    ranks = tuple(np.ndim(x) for x in jax.tree_util.tree_leaves(params_from_dict(table)))
+    return ranks if len(ranks) == leaves else None
+
+
+def check_call(name, params, trace_every=None, checkpoint=False, window=0, batched=False):
+    """What `simulate` / `simulate_batch` check before tracing: the kind of ``params`` and
+    the options, as the config loader checks a file (TypeError for a wrong kind,
+    ValueError for a wrong value, each saying what was expected), and that every leaf has
+    the rank of one variant (plus a leading batch axis for ``batched``)."""
+    if not isinstance(params, Params):
+        raise TypeError(
+            f"{name}: expected params of type jaxlos.Params (from jaxlos.load_config), got "
+            f"{type(params).__name__}"
+        )
+    if trace_every is not None:
+        _count(name, trace_every, "trace_every = None or an integer >= 1", 1)
+        if params.sim.n_rate % trace_every:
+            raise ValueError(
+                f"{name}: expected trace_every dividing the {params.sim.n_rate} rate-loop "
+                f"samples of the horizon, got {trace_every}"
+            )
+    if not isinstance(checkpoint, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected checkpoint = True or False, got {checkpoint!r}")
+    _count(name, window, "window = an integer >= 0 of rate-loop samples (0: exact)", 0)
+    if isinstance(params.plant, _params.LoopPlant):
+        return
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    try:
+        one = _one_variant_ranks(
+            params.sim.mode, params.pitch.controller, params.yaw.controller, len(leaves)
+        )
+    except (ValueError, KeyError):  # a controller or mode the loader does not know
+        return
+    if one is None:
+        return
+    first = None  # (batch size, leaf) of the first leaf
+    for (path, x), rank in zip(leaves, one):
+        shape = jnp.shape(x)
+        want = rank + batched
+        if len(shape) != want:
+            leaf = _params._leaf_name(path)
+            if batched:
+                raise ValueError(
+                    f"{name}: expected every leaf with a leading batch axis (jaxlos.batch, "
+                    f"jaxlos.load_batch), got {leaf} of shape {shape} (one variant's has "
+                    f"{rank} axes); for one variant call jaxlos.simulate"
+                )
+            raise ValueError(
+                f"{name}: expected one variant's params, got {leaf} of shape {shape} "
+                f"({rank} axes in one variant); for one value per variant use "
+                "jaxlos.batch / jaxlos.load_batch and jaxlos.simulate_batch"
+            )
+        if batched:
+            first = first or (shape[0], _params._leaf_name(path))
+            if shape[0] != first[0]:
+                raise ValueError(
+                    f"{name}: expected one batch size on every leaf, got {first[0]} "
+                    f"variants in {first[1]} and {shape[0]} in {_params._leaf_name(path)}"
+                )
+
+
+class _Checked:
+    """A jitted simulation whose arguments are checked (`check_call`) before jax sees
+    them; everything else (``lower``, the compile cache) is the jitted function's."""
+
+    def __init__(self, jitted, name, batched):
+        self._jitted, self._name, self._batched = jitted, name, batched
+        functools.update_wrapper(self, jitted)
+        self.__name__ = self.__qualname__ = name
+
+    def __call__(self, params, trace_every=None, checkpoint=False, window=0):
+        check_call(self._name, params, trace_every, checkpoint, window, self._batched)
+        return self._jitted(params, trace_every=trace_every, checkpoint=checkpoint,
+                            window=window)  # fmt: skip
+
+    def __getattr__(self, attr):
+        return getattr(self._jitted, attr)
+
+
+simulate = _Checked(jax.jit(_simulate, static_argnames=_STATIC), "simulate", False)
 simulate.__doc__ = """Simulate one variant over the horizon (jit-compiled): `step` scanned
 over every rate sample with `update_metrics` folded in.
 
@@ -356,11 +454,14 @@ Args:
         The values are unchanged; ``0`` (default) gives the exact derivative.
 Returns:
     `SimResult` with ``metrics[axis][name]``, ``traces`` and the final loop state.
+Raises:
+    TypeError / ValueError before tracing, saying what was expected: ``params`` not a
+    `Params`, an option of the wrong kind or value, a leaf with a batch axis (those go to
+    `simulate_batch`).
 """
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def simulate_batch(
+def _simulate_batch(
     params: Params, trace_every: int | None = None, checkpoint: bool = False, window: int = 0
 ) -> SimResult:
     """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
@@ -369,3 +470,8 @@ def simulate_batch(
     as one kernel, they run in cache-sized passes (`_devices.map_variants`)."""
     fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint, window=window)
     return _devices.map_variants(fn, params)
+
+
+simulate_batch = _Checked(
+    jax.jit(_simulate_batch, static_argnames=_STATIC), "simulate_batch", True
+)

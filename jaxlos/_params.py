@@ -196,10 +196,56 @@ def nominal_model(params: Params, name: str):
 def with_values(tree, values: dict):
     """Copy of a params pytree with leaves replaced by dotted field path, e.g.
     ``with_values(params, {"pitch.gains.k1": k1, "smoothing.stw_q": 0.5})``. Values are SI (the
-    fields of `Params`, not config keys); differentiable and jit-friendly."""
+    fields of `Params`, not config keys); differentiable and jit-friendly.
+
+    A concrete value is checked as the config loader checks its key (ValueError): finite,
+    and > 0 or >= 0 where the loader says so; a rate controller's gain must be >= 0 (a
+    zero switches its term off). Traced values are not checked."""
     for path, value in values.items():
+        if not isinstance(path, str):
+            raise TypeError(f"with_values: expected dotted field paths, got {path!r}")
+        _check_value(tree, path, value)
         tree = _replace_path(tree, path.split("."), value, path)
     return tree
+
+
+# Fields the config loader requires > 0 or >= 0, by their last names: with_values
+# refuses the values the loader would (the motor's and current loop's fields > 0 too).
+_POSITIVE = {"inertia_scale", "dt", "settle_band", "observer_band", "diverge_rate"}
+_NONNEGATIVE = {"friction", "gyro_std", "steady_start"}
+
+
+def _check_value(tree, path, value):
+    """A concrete number where the config loader checks its key: finite, and positive or
+    non-negative as the loader wants it (a traced value is the caller's to check)."""
+    if isinstance(value, jax.core.Tracer) or not isinstance(tree, Params):
+        return
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        return
+    if arr.dtype.kind not in "iuf":
+        return
+    parts = path.split(".")
+    last = parts[-1]
+    positive, nonneg = last in _POSITIVE, last in _NONNEGATIVE
+    axis = getattr(tree, parts[0], None) if parts[0] in ("pitch", "yaw") else None
+    if isinstance(axis, Axis) and len(parts) == 3 and parts[1] == "gains":
+        # >= 0: in code a zero switches a term off on purpose (a config asks > 0 of the
+        # gains outside the controller's may_be_zero, where a 0 is more likely a slip)
+        positive, nonneg = False, True
+    elif isinstance(axis, Axis) and parts[1:2] in (["current_gains"], ["motor"]):
+        positive = True
+    elif parts[0] == "smoothing":
+        nonneg = True
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"with_values: expected a finite value at {path!r}, got {value!r}")
+    if positive and not np.all(arr > 0):
+        raise ValueError(f"with_values: expected {path!r} > 0 (the config loader's rule), "
+                         f"got {value!r}")  # fmt: skip
+    if nonneg and not np.all(arr >= 0):
+        raise ValueError(f"with_values: expected {path!r} >= 0 (the config loader's rule), "
+                         f"got {value!r}")  # fmt: skip
 
 
 def _replace_path(node, parts, value, path):
@@ -238,6 +284,11 @@ def batch(params: Params, size: int, reference: Params | None = None) -> Params:
     Raises ValueError naming the leaf when a leaf holds one value per variant but no
     ``reference`` says so, or when its variants are not ``size``.
     """
+    what = f"batch: expected size = an integer >= 1 (the variant count), got {size!r}"
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)):
+        raise TypeError(what)
+    if size < 1:
+        raise ValueError(what)
     if reference is None:
         _check_one_variant(params)
         return jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (size,) + np.shape(x)), params)

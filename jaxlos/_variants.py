@@ -166,6 +166,15 @@ def load_batch(config, values: dict, overrides=None, source=None, size=None) -> 
     if isinstance(config, (str, Path)):
         source = source or str(config)
         config = read_toml(config)
+    if not isinstance(config, dict):
+        raise TypeError(f"load_batch: expected a config path or table (dict), got "
+                        f"{type(config).__name__}")  # fmt: skip
+    for name, arg in (("values", values), ("overrides", overrides or {})):
+        if not isinstance(arg, dict):
+            raise TypeError(f"load_batch: expected {name} as a dict of config key -> value, "
+                            f"got {type(arg).__name__}")  # fmt: skip
+    if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))):
+        raise TypeError(f"load_batch: expected size = None or an integer, got {size!r}")
     source = source or "<dict>"
     table = merge(config, overrides or {}, source)
     values = dict(values)
