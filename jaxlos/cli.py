@@ -23,16 +23,24 @@ class HelpFormatter(argparse.HelpFormatter):
         return text
 
 
+def warn_every(command: str, count: int, total: int, what: str, happened: str, hint: str):
+    """One console line when every run of a command went wrong the same way: a legal
+    input whose results mean nothing should not pass as a table of numbers."""
+    if total and count == total:
+        print(f"jaxlos {command}: warning: every {what} {happened} ({count} of {total}"
+              f"{hint}", file=sys.stderr)  # fmt: skip
+
+
 def warn_all_diverged(command: str, diverged: int, total: int, what="run"):
-    """One console line when every run of a command diverged or overflowed: a legal
-    input whose results are all NaN should not pass as a table of numbers."""
-    if total and diverged == total:
-        print(
-            f"jaxlos {command}: warning: every {what} diverged or overflowed ({diverged} of "
-            f"{total}: a rate past metrics.diverge_rate_deg_s, or inf/NaN); its metrics are "
-            "NaN: check the gains, amplitudes and noise levels (float32 overflows past 3.4e38)",
-            file=sys.stderr,
-        )
+    warn_every(command, diverged, total, what, "diverged or overflowed",
+               ": a rate past metrics.diverge_rate_deg_s, or inf/NaN); its metrics are NaN: "
+               "check the gains, amplitudes and noise levels")  # fmt: skip
+
+
+def warn_all_saturated(command: str, saturated: int, total: int, what="run"):
+    warn_every(command, saturated, total, what, "held its current command at the limit at "
+               "every sample", ", saturated_fraction = 1): the loop never controlled the rate; "
+               "check the gains, amplitudes and noise levels")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,7 +12,7 @@ from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
 from ._resources import find_config, shipped_configs
-from .cli import HelpFormatter, warn_all_diverged
+from .cli import HelpFormatter, warn_all_diverged, warn_all_saturated
 from .controllers import CONTROLLERS
 
 CONFIGS = shipped_configs()
@@ -106,12 +106,34 @@ def _floats(metrics):
     }
 
 
-def _diverged(results: dict) -> int:
-    """How many runs diverged on some axis."""
+def _count(results: dict, metric, test) -> int:
+    """How many runs have ``test(metric)`` on some axis."""
     return sum(
-        any(bool(np.any(np.asarray(m["diverged"]))) for m in r.metrics.values())
+        any(bool(np.any(test(np.asarray(m[metric])))) for m in r.metrics.values())
         for r in results.values()
     )
+
+
+def _warn(command, results, what="run"):
+    """Say so when every run diverged, or held its command at the limit throughout."""
+    n = len(results)
+    warn_all_diverged(command, _count(results, "diverged", lambda x: x > 0), n, what)
+    warn_all_saturated(command, _count(results, "saturated_fraction", lambda x: x >= 1), n,
+                       what)  # fmt: skip
+
+
+def check_float32(params: dict, source="--float32"):
+    """A finite value past float32's range would run as inf: refused, naming the field."""
+    big = float(np.finfo(np.float32).max)
+    for p in params.values():
+        for path, x in jax.tree_util.tree_leaves_with_path(p):
+            x = np.asarray(x)
+            if x.dtype.kind == "f" and np.any(np.isfinite(x) & (np.abs(x) > big)):
+                name = jax.tree_util.keystr(path, simple=True, separator=".")
+                raise _config.ConfigError(
+                    source, name, f"values float32 can hold (|x| <= {big:.3g}; the field's "
+                    "SI value, from its config key)", float(np.max(np.abs(x))),
+                )  # fmt: skip
 
 
 def _write_run(out, results, params, title):
@@ -163,12 +185,14 @@ def cmd_simulate(args):
     from ._sizes import check_simulate
 
     check_simulate(params, path, args.allow_large)
+    if args.float32:
+        check_float32(params)
     # the folder is claimed (checked, locked) before anything compiles
     with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
         results = simulate_all(params, dtype)
         metrics, _ = _write_run(out, results, params, table.get("name", path.stem))
     print(metrics_table(metrics))
-    warn_all_diverged("simulate", _diverged(results), len(results))
+    _warn("simulate", results)
     print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png) "
           f"in {time.perf_counter() - t0:.1f} s")  # fmt: skip
 
@@ -239,7 +263,7 @@ def _reproduce(out, cases, overrides):
         sub = out / case
         sub.mkdir(exist_ok=True)
         metrics, traces = _write_run(sub, results, params, f"Paper {case}")
-        warn_all_diverged("reproduce", _diverged(results), len(results), f"run of {case}")
+        _warn("reproduce", results, f"run of {case}")
         all_metrics[case] = metrics
         fd, fr, fi = figs[case]
         steady = float(params["pid"].sim.steady_start)

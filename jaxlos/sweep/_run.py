@@ -328,6 +328,10 @@ def run_sweep(
     dtype = float_dtype(spec.dtype, spec.source)
     variants = build_variants(spec)  # every check happens here, before any compile
     _sizes.check_sweep(spec, variants, dtype, allow_large)
+    if dtype == np.float32:
+        from ..commands import check_float32
+
+        check_float32({g: grp.params for g, grp in enumerate(variants.groups)}, spec.source)
     multi = jax.process_count() > 1
     if multi and out is None:
         raise ConfigError(spec.source, "--out", "an output folder every process can read "
