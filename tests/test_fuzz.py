@@ -37,6 +37,17 @@ def fuzz(cases: int):
     )  # fmt: skip
 
 
+def nested(depth: int, leaf=1.0):
+    """A value ``depth`` tables and lists deep (the loaders refuse past 64)."""
+    value = leaf
+    for i in range(depth):
+        value = {"a": value} if i % 2 else [value]
+    return value
+
+
+DEEP = st.builds(nested, st.sampled_from([2, 63, 64, 65, 500, 5000]))
+
+
 # What a value may be replaced by: every TOML type and the numbers that break code.
 ODD_NUMBERS = [0, -1, 1, -0.0, 2**31, 2**63 - 1, -(2**63), 10**30, math.nan, math.inf,
                -math.inf, 1e308, -1e308, 1e-308, 5e-324, 1e-12, 1e12, 0.5, 3.7]  # fmt: skip
@@ -51,13 +62,24 @@ VALUES = st.one_of(
     st.dictionaries(st.sampled_from(["x", "const", "amp", "key", "low"]),
                     st.sampled_from([1.0, -1.0, "a", math.inf]), max_size=2),
     st.none(),  # not TOML, but the loaders also take dicts from Python
+    DEEP,
 )  # fmt: skip
 SCALES = st.sampled_from([-1.0, 0.0, 1e-300, 1e-9, 1e9, 1e300, math.inf, math.nan])
+# Around the Nyquist frequencies of the shipped loops (rate 5 kHz, current 10 kHz) and far
+# past them; 20000.5 Hz would alias to 0.5 Hz at 20 kHz.
+FREQUENCIES = st.sampled_from([0.0, 0.5, 4999.0, 5000.0, 5000.5, 9999.9, 1e4, 10000.5,
+                               20000.5, 1e9, 1e300])  # fmt: skip
+FREQUENCY_KEYS = ("freq_hz", "f0_hz", "f1_hz")
+
+
 
 
 def _paths(node, prefix=()):
-    """Every (path to a table or list entry) in a parsed TOML document."""
+    """Every (path to a table or list entry) in a parsed TOML document, to 16 levels (a
+    value nested deeper by an earlier mutation is not walked into)."""
     out = []
+    if len(prefix) > 16:
+        return out
     items = node.items() if isinstance(node, dict) else enumerate(node)
     for k, v in items:
         out.append((*prefix, k))
@@ -81,8 +103,16 @@ def mutated(draw, documents: dict):
         for k in head:
             parent = parent[k]
         old = parent[last]
-        op = draw(st.sampled_from(["replace", "scale", "delete", "unknown", "stringify"]))
-        if op == "replace":
+        op = draw(st.sampled_from(["replace", "scale", "delete", "unknown", "stringify",
+                                   "frequency"]))  # fmt: skip
+        freqs = [p for p in paths if p[-1] in FREQUENCY_KEYS]
+        if op == "frequency" and freqs:  # a signal's frequency near or past a Nyquist
+            *head, last = draw(st.sampled_from(freqs))
+            parent = doc
+            for k in head:
+                parent = parent[k]
+            parent[last] = draw(FREQUENCIES)
+        elif op == "replace":
             parent[last] = draw(VALUES)
         elif op == "scale" and isinstance(old, (int, float)) and not isinstance(old, bool):
             parent[last] = old * draw(SCALES)
@@ -141,6 +171,30 @@ def _job(name, table):
 @given(mutated(JOBS))
 def test_fuzzed_tuning_jobs_load_or_raise_config_error(case):
     _loads_or_config_error(_job, *case)
+
+
+@fuzz(200)
+@given(
+    st.one_of(
+        st.tuples(st.sampled_from([0.0, -1.0, 1e-3, 0.1, 1.0, math.inf, math.nan]),
+                  st.sampled_from([1.0, 100.0, 1e4, 1e300, math.inf]),
+                  st.one_of(st.integers(-2, 50), st.sampled_from(
+                      [1e8 + 1, 1e12, 2.0**63, 1e300, 2.5, math.nan, math.inf])))
+        .map(lambda t: ":".join(map(str, t))),
+        st.lists(st.sampled_from(["1", "0", "-2", "nan", "1e300", "x", ""]), max_size=5)
+        .map(",".join),
+    )
+)  # fmt: skip
+def test_fuzzed_frequency_grids_parse_or_raise_config_error(text):
+    """``--freqs`` (LO:HI:N or a list): a small grid or a ConfigError, never an attempt to
+    allocate a grid past the size limit."""
+    from jaxlos.freqresp._run import parse_freqs
+
+    try:
+        freqs = parse_freqs(text)
+    except jaxlos.ConfigError:
+        return
+    assert 1 <= len(freqs) <= 50 and all(f > 0 for f in freqs)
 
 
 # -- what the fuzzer found, each refused by its loader now -------------------------------
