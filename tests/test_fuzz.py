@@ -190,10 +190,12 @@ def test_fuzzed_frequency_grids_parse_or_raise_config_error(text):
     allocate a grid past the size limit."""
     from jaxlos.freqresp._run import parse_freqs
 
-    try:
-        freqs = parse_freqs(text)
-    except jaxlos.ConfigError:
-        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # an inf or NaN got into the grid
+        try:
+            freqs = parse_freqs(text)
+        except jaxlos.ConfigError:
+            return
     assert 1 <= len(freqs) <= 50 and all(f > 0 for f in freqs)
 
 
@@ -208,6 +210,15 @@ def _with(doc, path, value):
         parent = parent[k]
     parent[last] = value
     return doc
+
+
+@pytest.mark.parametrize("text", ["0.0:1.0:inf", "1:inf:3", "1:nan:3"])
+def test_found_frequency_grids(text):
+    """OverflowError (int of inf), inf frequencies from geomspace."""
+    from jaxlos.freqresp._run import parse_freqs
+
+    with pytest.raises(jaxlos.ConfigError, match="--freqs"):
+        parse_freqs(text)
 
 
 @pytest.mark.parametrize(

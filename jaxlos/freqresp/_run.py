@@ -93,6 +93,8 @@ def parse_freqs(text, source="--freqs") -> np.ndarray:
         if ":" in text:
             lo, hi, n = text.split(":")
             lo, hi, n = float(lo), float(hi), float(n)
+            if not np.all(np.isfinite([lo, hi, n])):
+                raise ValueError
             if n != int(n) or n < 1 or not (0 < lo <= hi) or (n > 1 and lo == hi):
                 raise ValueError
             if n > _sizes.MAX_VARIANTS:  # each frequency is a variant: before allocating
