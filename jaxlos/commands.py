@@ -12,13 +12,14 @@ from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
 from ._resources import find_config, shipped_configs
-from .cli import HelpFormatter
+from .cli import HelpFormatter, warn_all_diverged, warn_all_saturated
 from .controllers import CONTROLLERS
 
 CONFIGS = shipped_configs()
 # `reproduce` runs the paper's controllers, whatever else is registered: its claims and
 # figures are the paper's.
 PAPER_CONTROLLERS = ("pid", "smc", "ftc", "sosmc_ftdo")
+REPRODUCE_SETS = ("pitch.controller", "yaw.controller")  # keys reproduce chooses itself
 
 
 def parse_set(items, source="--set"):
@@ -28,10 +29,15 @@ def parse_set(items, source="--set"):
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise _config.ConfigError(source, item, "KEY=VALUE")
+        deep = f"a value nested at most {_config.MAX_DEPTH} tables or lists deep"
         try:
             out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
             out[key.strip()] = value  # a bare word: a string
+        except RecursionError:
+            raise _config.ConfigError(source, key.strip(), deep) from None
+        if _config.too_deep(out[key.strip()]) is not None:
+            raise _config.ConfigError(source, key.strip(), deep)
     return out
 
 
@@ -100,6 +106,36 @@ def _floats(metrics):
     }
 
 
+def _count(results: dict, metric, test) -> int:
+    """How many runs have ``test(metric)`` on some axis."""
+    return sum(
+        any(bool(np.any(test(np.asarray(m[metric])))) for m in r.metrics.values())
+        for r in results.values()
+    )
+
+
+def _warn(command, results, what="run"):
+    """Say so when every run diverged, or held its command at the limit throughout."""
+    n = len(results)
+    warn_all_diverged(command, _count(results, "diverged", lambda x: x > 0), n, what)
+    warn_all_saturated(command, _count(results, "saturated_fraction", lambda x: x >= 1), n,
+                       what)  # fmt: skip
+
+
+def check_float32(params: dict, source="--float32"):
+    """A finite value past float32's range would run as inf: refused, naming the field."""
+    big = float(np.finfo(np.float32).max)
+    for p in params.values():
+        for path, x in jax.tree_util.tree_leaves_with_path(p):
+            x = np.asarray(x)
+            if x.dtype.kind == "f" and np.any(np.isfinite(x) & (np.abs(x) > big)):
+                name = jax.tree_util.keystr(path, simple=True, separator=".")
+                raise _config.ConfigError(
+                    source, name, f"values float32 can hold (|x| <= {big:.3g}; the field's "
+                    "SI value, from its config key)", float(np.max(np.abs(x))),
+                )  # fmt: skip
+
+
 def _write_run(out, results, params, title):
     for old in [*out.glob("rate_*.png"), *out.glob("iq_*.png"), *out.glob("dhat_*.png")]:
         old.unlink()  # --overwrite: no figure of an earlier run beside these metrics
@@ -149,7 +185,8 @@ def cmd_simulate(args):
     from ._sizes import check_simulate
 
     check_simulate(params, path, args.allow_large)
-    # the folder is claimed (checked, locked) before anything compiles
+    if args.float32:
+        check_float32(params)
     log_axis = _check_log_args(args, params)
     # the folder is claimed (checked, locked) before anything compiles
     with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
@@ -158,6 +195,7 @@ def cmd_simulate(args):
         if args.log:
             _write_log(args, next(iter(params.values())), next(iter(traces.values())), log_axis)
     print(metrics_table(metrics))
+    _warn("simulate", results)
     log = f", {args.log}" if args.log else ""
     print(f"wrote {out}/ (metrics.json, metrics.md, traces.npz, *.png{log}) "
           f"in {time.perf_counter() - t0:.1f} s")  # fmt: skip
@@ -238,10 +276,23 @@ def cmd_reproduce(args):
     out = Path(args.out)
     cases = {"case1": CONFIGS / "case1.toml", "case2": CONFIGS / "case2.toml"}
     overrides = parse_set(args.set)
+    for key in REPRODUCE_SETS:  # reproduce sets these itself: a --set would be ignored
+        if key in overrides:
+            raise _config.ConfigError(
+                "--set", key, "a key that reproduce leaves to the configs (it runs the "
+                f"paper's four controllers: {', '.join(PAPER_CONTROLLERS)})", overrides[key],
+            )  # fmt: skip
+    from ._sizes import check_simulate
+
     for path in cases.values():  # validate before anything compiles
-        for c in PAPER_CONTROLLERS:
-            _config.load_config(path, dict(overrides, **{"pitch.controller": c}))
-    out = _io.prepare_out_dir(out, overwrite=args.overwrite)
+        params = load_controllers(path, PAPER_CONTROLLERS, overrides)
+        # each case runs its four controllers twice (noisy, noise-free), then one again
+        check_simulate(params, path, args.allow_large, repeats=2.25)
+    with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
+        _reproduce(out, cases, overrides)
+
+
+def _reproduce(out, cases, overrides):
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}
@@ -250,6 +301,7 @@ def cmd_reproduce(args):
         sub = out / case
         sub.mkdir(exist_ok=True)
         metrics, traces = _write_run(sub, results, params, f"Paper {case}")
+        _warn("reproduce", results, f"run of {case}")
         all_metrics[case] = metrics
         fd, fr, fi = figs[case]
         steady = float(params["pid"].sim.steady_start)
@@ -331,5 +383,8 @@ def register_reproduce(sub):
     p.add_argument("--out", default="runs/reproduce", help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace files in an existing --out")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a value of both cases' configs")  # fmt: skip
+                   help="override a value of both cases' configs (not the controllers: "
+                   "reproduce runs the paper's four)")  # fmt: skip
+    p.add_argument("--allow-large", action="store_true",
+                   help="run past the size limits (steps, traces, delay line)")  # fmt: skip
     p.set_defaults(func=cmd_reproduce)
