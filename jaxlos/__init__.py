@@ -12,6 +12,7 @@ from ._config import params_from_dict as params_from_dict
 from ._config import read_toml as read_toml
 from ._config import set_key as set_key
 from ._config import split_key as split_key
+from ._devices import chunk_size as chunk_size
 from ._devices import map_variants as map_variants
 from ._devices import spread as spread
 from ._fast_cpu import SlowSettingsWarning as SlowSettingsWarning
@@ -45,7 +46,6 @@ from ._numerics import spow as spow
 from ._params import SITES as SITES
 from ._params import Params as Params
 from ._params import Smoothing as Smoothing
-from ._params import batch as batch
 from ._params import cast as cast
 from ._params import with_values as with_values
 from ._resources import find_config as find_config
@@ -59,7 +59,7 @@ from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
 from ._variants import Chunk as Chunk
 from ._variants import Draw as Draw
 from ._variants import Group as Group
-from ._variants import chunk_size as chunk_size
+from ._variants import batch as batch
 from ._variants import draw_values as draw_values
 from ._variants import group_by_structure as group_by_structure
 from ._variants import load_batch as load_batch

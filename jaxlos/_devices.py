@@ -9,14 +9,12 @@ device per core (``XLA_FLAGS=--xla_force_host_platform_device_count=N``, which t
 is faster than one device using every core).
 """
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._fast_cpu import ONE_KERNEL, warn_if_slow
+from ._fast_cpu import loops_are_one_kernel, warn_if_slow
 
 
 def variant_sharding(devices=None) -> NamedSharding:
@@ -51,35 +49,30 @@ CHUNK_PER_DEVICE = 64
 MIN_PASSES = 8
 
 
-def loops_are_one_kernel() -> bool:
-    """Whether XLA compiles each simulation loop into one kernel: the CPU backend with the
-    ``xla_cpu_small_while_loop_byte_threshold`` option that `jaxlos.use_fast_cpu` sets.
-    XLA reads ``XLA_FLAGS`` when its backend starts."""
-    return jax.default_backend() == "cpu" and ONE_KERNEL in os.environ.get("XLA_FLAGS", "")
+def chunk_size(n: int, most: int, multiple: int = 1) -> int:
+    """The size of the fewest equal chunks of at most ``most`` (rounded down to a multiple
+    of ``multiple``) that cover ``n`` variants, rounded up to a multiple of ``multiple``:
+    balanced, so the last chunk pads at most a few variants."""
+    most = max(multiple, most // multiple * multiple)
+    count = -(-n // most)
+    size = -(-n // count)
+    return -(-size // multiple) * multiple
 
 
-def multi_output_fusion() -> bool:
-    """Whether ``XLA_FLAGS`` turns on XLA's multi-output fusion, which the command leaves
-    off (`_numerics.computed_together` then steps aside)."""
-    return "xla_cpu_use_multi_output_fusion=true" in os.environ.get("XLA_FLAGS", "").lower()
-
-
-def chunk_size(size: int) -> int:
+def pass_size(size: int) -> int:
     """Variants per pass of the loop for a batch of ``size`` (``size``: one pass): as few
-    passes as keep each at most `CHUNK_PER_DEVICE` per device, balanced by the variants
-    layer's planner (`jaxlos.chunk_size`: a multiple of the device count)."""
-    from ._variants import chunk_size as balanced
-
+    passes as keep each at most `CHUNK_PER_DEVICE` per device, balanced
+    (`chunk_size`: a multiple of the device count)."""
     n_dev = jax.local_device_count()
     target = CHUNK_PER_DEVICE * n_dev
     if not loops_are_one_kernel() or size < MIN_PASSES * target:
         return size
-    return balanced(size, target, n_dev)
+    return chunk_size(size, target, n_dev)
 
 
 def map_variants(fn, tree, in_axes=0):
     """``jax.vmap(fn, in_axes=(in_axes,))(tree)``, spread over the devices (`spread`), in
-    passes of `chunk_size` variants one after the other (``jax.lax.map``).
+    passes of `pass_size` variants one after the other (``jax.lax.map``).
 
     ``in_axes`` is 0 or, per leaf of ``tree``, 0 (one value per variant) or None (one
     value for all). A batch that is not a multiple of the chunk is padded with copies of
@@ -110,7 +103,7 @@ def _map_variants(fn, treedef, axes, leaves):
         return jax.vmap(one)(*spread(batch, batch[0].shape[0]))
 
     batch = [leaves[i] for i in mapped]
-    chunk = chunk_size(size)
+    chunk = pass_size(size)
     if chunk == size:
         return run(batch)
     n = -(-size // chunk)

@@ -12,7 +12,7 @@ import sys
 import warnings
 
 # The option that makes each while loop of up to 1 GB of state one kernel; the other
-# modules ask for it by this name (`_devices.loops_are_one_kernel`).
+# modules ask for it by this name (`loops_are_one_kernel`).
 ONE_KERNEL = "xla_cpu_small_while_loop_byte_threshold"
 EXTRA_OPTIONS = "--xla_backend_extra_options"
 
@@ -58,6 +58,21 @@ def fast_xla_flags(environ) -> str:
         if not any(t == flag or t.startswith(flag + "=") for t in tokens):
             tokens.append(f"{flag}={value}")
     return " ".join(tokens)
+
+
+def loops_are_one_kernel() -> bool:
+    """Whether XLA compiles each simulation loop into one kernel: the CPU backend with the
+    ``xla_cpu_small_while_loop_byte_threshold`` option that `use_fast_cpu` sets.
+    XLA reads ``XLA_FLAGS`` when its backend starts."""
+    import jax
+
+    return jax.default_backend() == "cpu" and ONE_KERNEL in os.environ.get("XLA_FLAGS", "")
+
+
+def multi_output_fusion() -> bool:
+    """Whether ``XLA_FLAGS`` turns on XLA's multi-output fusion, which the command leaves
+    off (`_fast.computed_together` then steps aside)."""
+    return "xla_cpu_use_multi_output_fusion=true" in os.environ.get("XLA_FLAGS", "").lower()
 
 
 def backend_started() -> bool:
@@ -115,8 +130,6 @@ def _outside_libraries() -> int:
 def warn_if_slow() -> None:
     """Warn, once per process, that a batch runs on a CPU under XLA's defaults."""
     import jax
-
-    from ._devices import loops_are_one_kernel
 
     if _warned or jax.default_backend() != "cpu" or loops_are_one_kernel():
         return

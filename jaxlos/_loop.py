@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from . import _anchor as anchor
 from . import _devices, _metrics, _motor, _params, _plant, _signals
-from ._fast import anchor, log_positive, sin_cos
+from ._fast import log_positive, sin_cos
 from ._params import SITES, Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
 
@@ -38,7 +39,7 @@ class AxisState:
 class LoopState:
     plant: _plant.PlantState
     axes: tuple  # AxisState per driven axis, ``params.axes`` order
-    anchor: anchor.Anchor  # the plant's carried sin/cos (`_fast.anchor`)
+    anchor: anchor.Anchor  # the plant's carried sin/cos (`_anchor`)
 
 
 @jax.tree_util.register_dataclass

@@ -227,62 +227,7 @@ def cast(params: Params, dtype) -> Params:
     return jax.tree_util.tree_map(f, params)
 
 
-def batch(params: Params, size: int, reference: Params | None = None) -> Params:
-    """Give every leaf a leading batch axis of ``size`` (for `simulate_batch`).
-
-    Without ``reference`` every leaf is broadcast to ``(size, *leaf.shape)``. With it (the
-    same config loaded with scalar values), leaves already holding one value per variant,
-    as `params_from_dict` makes from numpy arrays, are kept and the rest broadcast:
-    each leaf becomes ``(size, *reference_leaf.shape)``.
-
-    Raises ValueError naming the leaf when a leaf holds one value per variant but no
-    ``reference`` says so, or when its variants are not ``size``.
-    """
-    if reference is None:
-        _check_one_variant(params)
-        return jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (size,) + np.shape(x)), params)
-
-    def grow(path, x, r):
-        one = np.shape(r)
-        try:
-            return np.broadcast_to(x, (size, *one))
-        except ValueError:
-            raise ValueError(
-                f"batch: {_leaf_name(path)} has shape {np.shape(x)}; expected {one} (one "
-                f"value for every variant) or {(size, *one)} (one per variant, size = {size})"
-            ) from None
-
-    return jax.tree_util.tree_map_with_path(grow, params, reference)
-
-
-def _leaf_name(path) -> str:
-    return jax.tree_util.keystr(path, simple=True, separator=".")
-
-
-def _check_one_variant(params: Params):
-    """Fail where a leaf has more axes than one variant's value has (e.g. ``k1`` loaded
-    from an array): broadcast again, its variants would become part of each variant's
-    shape and the simulation would fail deep inside its scan. One variant's shapes are
-    those of the default config with the same mode and controllers."""
-    from ._config import params_from_dict  # _config builds Params: import it late
-
-    axes = {n: {"controller": params.axis(n).controller} for n in ("pitch", "yaw")}
-    one = params_from_dict({"sim": {"mode": params.sim.mode}, **axes}, "<one variant>")
-    # By name, not by tree structure: the structure also holds static values (step
-    # counts, switches) that differ from the defaults' without changing any leaf's rank.
-    shapes = {_leaf_name(k): np.shape(r) for k, r in jax.tree_util.tree_leaves_with_path(one)}
-    for path, x in jax.tree_util.tree_leaves_with_path(params):
-        name = _leaf_name(path)
-        if name in shapes and np.ndim(x) > len(shapes[name]):
-            raise ValueError(
-                f"batch: {name} has shape {np.shape(x)}, more axes than one variant's value "
-                f"(shape {shapes[name]} in the default config): it already holds one value "
-                "per variant. Pass reference= (the same config loaded with scalar values) "
-                "so that batch keeps such leaves and broadcasts the rest"
-            )
-
-
 __all__ = [
-    "Params", "Sim", "Smoothing", "SITES", "Plant", "Axis", "Base", "cast", "batch",
-    "with_values", "MODES",
+    "Params", "Sim", "Smoothing", "SITES", "Plant", "Axis", "Base", "cast", "with_values",
+    "MODES",
 ]  # fmt: skip

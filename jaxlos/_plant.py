@@ -88,7 +88,7 @@ def scenario_signals(params: Params) -> tuple:
 
 def exogenous(params: Params, t, sines=None, sine_rates=None) -> Exogenous:
     """The scenario's signals at time ``t``. ``sines`` and ``sine_rates``: where the caller
-    has them (`_fast.anchor`), the ``(sin, cos)`` of each signal's sine phases at ``t``
+    has them (`_anchor`), the ``(sin, cos)`` of each signal's sine phases at ``t``
     and their time derivatives, in `scenario_signals` order."""
     signals = scenario_signals(params)
     sines = sines or (None,) * len(signals)

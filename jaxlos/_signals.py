@@ -6,7 +6,7 @@ axis) traces no code. Time derivatives are exact, by ``jax.jvp``.
 
 Every function here takes the time ``t`` and, optionally, ``sines``: the ``(sin, cos)``
 of the sine terms' phases at ``t`` where the caller already has them (the loop carries
-them from one RK4 stage to the next, `_fast.anchor`); otherwise they are computed.
+them from one RK4 stage to the next, `_anchor`); otherwise they are computed.
 """
 
 from dataclasses import dataclass, field

@@ -2,13 +2,14 @@
 
 One layer serves `jaxlos sweep`, `jaxlos tune` and the Python API:
 
+- `batch`: one scenario's `Params` with a leading variant axis on every leaf;
 - keys: the dotted config keys of `jaxlos.merge` (``"pitch.load_torque.sines.0.amp"``);
 - `Draw`: a random draw at a key, one schema for sweep specs and tuning jobs;
 - `load_batch`: a scenario with one value per variant at some keys, as batched `Params`
   whose every leaf has the variant axis, or a `ConfigError` before anything compiles;
 - `Group` and `group_by_structure`: batches that share one compiled structure merged
   into one (signals padded to a common length);
-- `chunk_size` and `plan_chunks`: how a batch is split into passes or chunks.
+- `plan_chunks`: how a batch is split into chunks.
 """
 
 import copy
@@ -21,7 +22,8 @@ import numpy as np
 
 from . import _signals
 from ._config import ConfigError, _Reader, merge, params_from_dict, read_toml, set_key
-from ._params import Params, batch
+from ._devices import chunk_size
+from ._params import Params
 from ._signals import Signal
 
 # The top-level tables of a scenario config: a batch key lies in one of them.
@@ -33,6 +35,63 @@ STRUCTURAL_KEYS = (
     "sim.delay_samples", "sim.anti_windup", "motor.voltage_limit", "pitch.controller",
     "yaw.controller",
 )  # fmt: skip
+
+# -- batches ----------------------------------------------------------------------------
+
+
+def batch(params: Params, size: int, reference: Params | None = None) -> Params:
+    """Give every leaf a leading batch axis of ``size`` (for `simulate_batch`).
+
+    Without ``reference`` every leaf is broadcast to ``(size, *leaf.shape)``. With it (the
+    same config loaded with scalar values), leaves already holding one value per variant,
+    as `params_from_dict` makes from numpy arrays, are kept and the rest broadcast:
+    each leaf becomes ``(size, *reference_leaf.shape)``.
+
+    Raises ValueError naming the leaf when a leaf holds one value per variant but no
+    ``reference`` says so, or when its variants are not ``size``.
+    """
+    if reference is None:
+        _check_one_variant(params)
+        return jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (size,) + np.shape(x)), params)
+
+    def grow(path, x, r):
+        one = np.shape(r)
+        try:
+            return np.broadcast_to(x, (size, *one))
+        except ValueError:
+            raise ValueError(
+                f"batch: {_leaf_name(path)} has shape {np.shape(x)}; expected {one} (one "
+                f"value for every variant) or {(size, *one)} (one per variant, size = {size})"
+            ) from None
+
+    return jax.tree_util.tree_map_with_path(grow, params, reference)
+
+
+def _leaf_name(path) -> str:
+    return jax.tree_util.keystr(path, simple=True, separator=".")
+
+
+def _check_one_variant(params: Params):
+    """Fail where a leaf has more axes than one variant's value has (e.g. ``k1`` loaded
+    from an array): broadcast again, its variants would become part of each variant's
+    shape and the simulation would fail deep inside its scan. One variant's shapes are
+    those of the default config with the same mode and controllers."""
+    axes = {n: {"controller": params.axis(n).controller} for n in ("pitch", "yaw")}
+    one = params_from_dict({"sim": {"mode": params.sim.mode}, **axes}, "<one variant>")
+    # By name, not by tree structure: the structure also holds static values (step
+    # counts, switches) that differ from the defaults' without changing any leaf's rank.
+    shapes = {_leaf_name(k): np.shape(r) for k, r in jax.tree_util.tree_leaves_with_path(one)}
+    for path, x in jax.tree_util.tree_leaves_with_path(params):
+        name = _leaf_name(path)
+        if name in shapes and np.ndim(x) > len(shapes[name]):
+            raise ValueError(
+                f"batch: {name} has shape {np.shape(x)}, more axes than one variant's value "
+                f"(shape {shapes[name]} in the default config): it already holds one value "
+                "per variant. Pass reference= (the same config loaded with scalar values) "
+                "so that batch keeps such leaves and broadcasts the rest"
+            )
+
+
 
 # -- draws ------------------------------------------------------------------------------
 
@@ -334,16 +393,6 @@ def _padded(params, members):
 # -- chunks -----------------------------------------------------------------------------
 
 
-def chunk_size(n: int, most: int, multiple: int = 1) -> int:
-    """The size of the fewest equal chunks of at most ``most`` (rounded down to a multiple
-    of ``multiple``) that cover ``n`` variants, rounded up to a multiple of ``multiple``:
-    balanced, so the last chunk pads at most a few variants."""
-    most = max(multiple, most // multiple * multiple)
-    count = -(-n // most)
-    size = -(-n // count)
-    return -(-size // multiple) * multiple
-
-
 @dataclass(frozen=True)
 class Chunk:
     index: int
@@ -365,7 +414,7 @@ def plan_chunks(sizes, bytes_per_variant, budget_bytes, cap, multiple=1, source=
                 budget_key="memory_budget_gb", unit=1e9) -> list:  # fmt: skip
     """Chunks of each group (``sizes[g]`` variants of ``bytes_per_variant[g]`` bytes): as
     large as ``budget_bytes`` per device (``multiple`` devices) and ``cap`` variants allow,
-    balanced (`chunk_size`). A budget below one variant is a `ConfigError` on
+    balanced (`_devices.chunk_size`). A budget below one variant is a `ConfigError` on
     ``budget_key`` (stated in units of ``unit`` bytes)."""
     chunks = []
     for g, (n, b) in enumerate(zip(sizes, bytes_per_variant)):

@@ -5,7 +5,7 @@
 - the hand-differentiated gimbal kinematics and the closed-form mass matrix against the
   autodiff forms (``jax.jvp`` of eq. 1, ``jax.jacfwd`` of the rows);
 - the block-wise gyro noise against one draw per sample;
-- the RK4 stages' sin/cos rotated from the current-loop period's start (`_fast.anchor`,
+- the RK4 stages' sin/cos rotated from the current-loop period's start (`_anchor`,
   `_fast.sin_cos_near`, signals given their sines) against evaluating each stage anew;
 - `_fast.computed_together` (several values from one fused loop) against its inputs.
 """
@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 import jaxlos
+from jaxlos import _anchor as anchor
 from jaxlos import _fast, _gimbal, _loop, _numerics, _params, _plant, _signals
-from jaxlos._fast import anchor
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -185,7 +185,7 @@ def _signal(dtype):
 @pytest.mark.parametrize("tau", [0.0, 2.5e-5, 5e-5, 1e-4])
 def test_signals_given_their_sines_equal_signals_computed_afresh(tau, x64):
     """value, rate and integral at ``t + tau`` with the sines' (sin, cos) and rates given,
-    rotated from ``t`` as the loop does (`_fast.anchor`), equal those computed at ``t + tau``
+    rotated from ``t`` as the loop does (`_anchor`), equal those computed at ``t + tau``
     directly; also across a step's ramp."""
     dtype = _dtype()
     sig = _signal(dtype)

@@ -1,13 +1,13 @@
 """Speed devices: the few tricks XLA's CPU backend rewards, each behind one name.
 
 The physics calls these by name and reads like its equations; the measurements behind
-each device are in benchmarks/README.md.
+each device are in benchmarks/README.md. The package imports nothing else of jaxlos
+but the XLA settings (`jaxlos._fast_cpu`), so any layer may use it (the loop's carried
+sin/cos, which needs the plant, is `jaxlos._anchor`, built from `rotate`).
 
 - `sin_cos`, `cbrt`, `log_positive`: vectorizable forms of libm functions (XLA's CPU
   backend calls scalar libm, which keeps the loop around them from vectorizing).
 - `rotate`, `sin_cos_near`: the (sin, cos) of an angle near one whose (sin, cos) is known.
-- `anchor` (a module): the loop's carried sin/cos of the joint angles and scenario sines,
-  rotated from RK4 stage to stage instead of recomputed.
 - `sign_and_root`: a super-twisting law's ``sign(x)`` and ``|x|^(1/2) sign(x)`` from one
   reciprocal square root.
 - `computed_together`: several values from one fused loop, so their shared work is done

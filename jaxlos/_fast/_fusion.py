@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .._devices import multi_output_fusion
+from .._fast_cpu import multi_output_fusion
 
 
 def sign_and_root(x, eps=0.0):

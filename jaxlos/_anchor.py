@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .. import _plant, _signals
-from ._libm import rotate, sin_cos, sin_cos_near
+from . import _plant, _signals
+from ._fast import rotate, sin_cos, sin_cos_near
 
 REANCHOR = 32  # rate samples between anchors computed from scratch
 
