@@ -155,7 +155,7 @@ def run_methods(job_path, out, methods, seeds):
         )  # fmt: skip
     best = min(summary["methods"], key=lambda m: summary["methods"][m]["mean_heldout_at_budget"])
     summary["best_at_equal_wall_clock"] = best
-    if "cmaes" in runs:  # the yardstick: every method at CMA-ES's mean wall-clock
+    if "cmaes" in runs:  # the gradient target's yardstick: every method at CMA-ES's mean wall-clock
         t = summary["methods"]["cmaes"]["mean_optimisation_s"]
         summary["cmaes_wall_clock_s"] = t
         for m, rs in runs.items():

@@ -1,4 +1,4 @@
-"""Fuzzed inputs (issue 14): the shipped configs, sweep specs and tuning jobs, mutated
+"""Fuzzed inputs: the shipped configs, sweep specs and tuning jobs, mutated
 (wrong types, signs, NaN/inf, huge and tiny values, unknown keys, missing sections),
 either load or raise `jaxlos.ConfigError`, never another exception. Seeded
 (``derandomize``), so a failure is the same case on every run; loading only, nothing

@@ -1,4 +1,4 @@
-"""Bad inputs and damaged state refused cleanly (issue 14): one line naming the file, key
+"""Bad inputs and damaged state refused cleanly: one line naming the file, key
 or path, exit status 2 (130 for Ctrl-C); one writer per output folder; size checks
 before anything compiles; damaged checkpoints kept and refused, damaged chunks re-run."""
 
@@ -51,7 +51,7 @@ def no_simulate(monkeypatch):
     monkeypatch.setattr(commands, "simulate_all", boom)
 
 
-# -- defect 1: --set pitch.controller -------------------------------------------------
+# -- --set pitch.controller ------------------------------------------------------------
 
 
 def test_set_controller_is_the_one_run(tmp_path, capsys):
@@ -70,7 +70,7 @@ def test_set_controller_unknown_is_refused(tmp_path, capsys, no_simulate):
     assert rc == 2 and "--controller" in _err(capsys)
 
 
-# -- defects 2, 3: --out checked first, unwritable --out -------------------------------
+# -- --out checked first, unwritable --out ---------------------------------------------
 
 
 def test_out_refused_before_simulating(tmp_path, capsys, no_simulate):
@@ -117,7 +117,7 @@ class _Fixed:
         return self.args
 
 
-# -- defect 10: Ctrl-C ------------------------------------------------------------------
+# -- Ctrl-C ----------------------------------------------------------------------------
 
 
 def test_ctrl_c_exits_130_with_a_resume_hint(monkeypatch, capsys):
@@ -132,7 +132,7 @@ def test_ctrl_c_exits_130_with_a_resume_hint(monkeypatch, capsys):
     assert "interrupted" in err and "--resume" in err
 
 
-# -- defect 4: sizes --------------------------------------------------------------------
+# -- sizes -----------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -187,7 +187,7 @@ def test_tune_variants_refused_before_drawing(tmp_path):
         check_tune(job)
 
 
-# -- defect 13: wording -----------------------------------------------------------------
+# -- wording ---------------------------------------------------------------------------
 
 
 def test_numpy_values_read_as_numbers():
@@ -305,7 +305,7 @@ def test_two_runs_racing_into_one_new_folder(tmp_path):
         assert len(list(out.glob("results_*.csv"))) == 1
 
 
-# -- defects 5, 6: damaged checkpoint, diverging simulate ---------------------------------
+# -- damaged checkpoint, diverging simulate --------------------------------------------
 
 
 @pytest.mark.parametrize("damage", [b"", b"PK\x03\x04garbled", None])
@@ -336,7 +336,7 @@ def test_diverging_simulate_writes_figures_and_no_stale_ones(tmp_path, capsys):
     assert (out / "rate_pitch.png").read_bytes()[:4] == b"\x89PNG"
 
 
-# -- defect 12: log = false bounds ------------------------------------------------------
+# -- log = false bounds ----------------------------------------------------------------
 
 
 @pytest.mark.parametrize("lower", [0.0, -5.0])
@@ -361,7 +361,7 @@ def test_linear_bounds_may_reach_zero_where_the_controller_allows_it(tmp_path):
         load_job(write_job(tmp_path / "job.toml", **job))
 
 
-# -- defect 7: a tune job that diverges at the initial gains ----------------------------
+# -- a tune job that diverges at the initial gains -------------------------------------
 
 
 @pytest.mark.parametrize("method", ["grad", "cmaes"])

@@ -1,6 +1,6 @@
 """A sweep over two real processes (`jax.distributed` on CPU, coordinator on localhost):
 the table equals a one-process run's, process 0 alone writes the files, and after one
-process is killed ``--resume`` finishes the sweep (issue 14). Every wait is bounded: a
+process is killed ``--resume`` finishes the sweep. Every wait is bounded: a
 stuck process is killed and the test fails instead of hanging."""
 
 import json
