@@ -19,10 +19,27 @@ try:
 except ModuleNotFoundError as e:
     raise SystemExit(f"jaxlos is not installed ({e}): pip install -e '.[test]' first") from e
 
+import atexit  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# One persistent compilation cache for the run, in a folder of its own (removed at the
+# end): a test that builds the same loop as an earlier one, and every `jaxlos` command
+# the tests start in a subprocess (which inherits the environment), loads the compiled
+# kernel instead of compiling it again. Nothing outlives the run. JAXLOS_TEST_CACHE=0
+# turns it off (to compare).
+if os.environ.get("JAXLOS_TEST_CACHE", "1") != "0":
+    _CACHE = tempfile.mkdtemp(prefix="jaxlos-tests-xla-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
 # --- shared fixtures (added by the core test suite) ---------------------------------
@@ -38,7 +55,17 @@ def _count_compiles(event, duration_secs, **kwargs):
         _compiles.append(kwargs.get("fun_name", "?"))
 
 
+def _count_cache_hits(event, **kwargs):
+    # a kernel loaded from the run's compilation cache was still asked for: it counts as a
+    # compile, so that "compiles once" and "never recompiles" check the same as uncached
+    if event == _CACHE_HIT_EVENT:
+        _compiles.append(_FROM_CACHE)
+
+
+_FROM_CACHE = "(from the compilation cache)"
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 jax.monitoring.register_event_duration_secs_listener(_count_compiles)
+jax.monitoring.register_event_listener(_count_cache_hits)
 
 
 @pytest.fixture
@@ -77,3 +104,11 @@ def no_tuning_compile(monkeypatch):
     monkeypatch.setattr(_grad, "_compile", refuse)
     monkeypatch.setattr(jaxlos, "simulate_batch", refuse)
     monkeypatch.setattr(_report, "simulate_batch", refuse)
+
+
+def pytest_terminal_summary(terminalreporter):
+    # the suite's time is mostly compiles: their count says whether a change shared them
+    hits = _compiles.count(_FROM_CACHE)
+    terminalreporter.write_line(
+        f"XLA compiles: {len(_compiles) - hits}, kernels loaded from the run's cache: {hits}"
+    )

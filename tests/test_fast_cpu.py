@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxlos
 from jaxlos import _fast_cpu
@@ -80,6 +81,7 @@ def _run(mode):
     return dict(line.split(" ", 1) for line in proc.stdout.splitlines() if " " in line)
 
 
+@pytest.mark.slow
 def test_defaults_warn_once_and_a_late_call_changes_nothing():
     """Under XLA's defaults the first batch warns, naming the call that fixes it, at the
     user's line; later batches do not; `use_fast_cpu` after the backend started warns
@@ -92,6 +94,7 @@ def test_defaults_warn_once_and_a_late_call_changes_nothing():
     assert out["DEVICES"] == "1"
 
 
+@pytest.mark.slow
 def test_use_fast_cpu_before_jax_starts_sets_the_flags_and_silences_the_warning():
     out = _run("fast")
     cores = len(os.sched_getaffinity(0))

@@ -265,6 +265,7 @@ def test_lock_refuses_a_second_writer_and_names_the_holder(tmp_path, capsys):
         pass  # released: free again
 
 
+@pytest.mark.slow
 def test_stale_lock_of_a_killed_run_is_taken_over(tmp_path):
     out = tmp_path / "o"
     code = f"from jaxlos import _io; import os; _io.OutDirLock({str(out)!r}).acquire(); os._exit(0)"
