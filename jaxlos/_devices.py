@@ -41,7 +41,7 @@ def spread(tree, size: int):
 # reads again what it uses), so a pass whose arrays stay in the core's first-level cache
 # (64 float64 variants: half a kilobyte per array) is faster. With XLA's defaults every
 # fused loop is its own kernel launch and passes this small are slower, so none are used.
-# The measurements are in benchmarks/README.md ("Levers").
+# The measurements are in benchmarks/README.md ("Decisions").
 CHUNK_PER_DEVICE = 64
 # Each pass costs compile time, which a small batch (the tuner's kernels hold a few
 # hundred variants) does not win back, so a batch is split only into this many passes or

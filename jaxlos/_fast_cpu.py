@@ -4,7 +4,7 @@ XLA reads ``XLA_FLAGS`` once, when JAX's backend starts (the first computation, 
 import), so the settings can only be chosen before that: the ``jaxlos`` command does it
 in `jaxlos.cli.main`, a user's script with `use_fast_cpu`. Code that runs the loop under
 XLA's defaults on a CPU gets one `SlowSettingsWarning` per process (`warn_if_slow`).
-The measurements are in benchmarks/README.md ("Levers", "In the user's own process").
+The measurements are in benchmarks/README.md ("XLA settings", "In the user's own process").
 """
 
 import os

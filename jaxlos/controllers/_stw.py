@@ -31,7 +31,7 @@ def voltage(gains: STWGains, v, i_ref, i, Rs, L, period, eps=0.0):
     """Voltage command and next integral state ``v`` for one current-loop period.
 
     The two come out of one fused loop (`computed_together`), so that the error's sign
-    and root are computed once for both (benchmarks/README.md, "Levers")."""
+    and root are computed once for both (benchmarks/README.md, "Decisions")."""
     e = i_ref - i
     sgn, root = sign_and_root(e, eps)
     u = Rs * i + L * (gains.k1 * root + v)
