@@ -1,17 +1,20 @@
-"""Paired speed comparison of two copies of jaxlos in one process.
+"""Paired speed comparison of copies of jaxlos in one process.
 
-    python benchmarks/compare_builds.py OLD_DIR NEW_DIR [--scenario case2] [--dtype float64]
-        [--batch 4096] [--rounds 10]
+    python benchmarks/compare_builds.py OLD_DIR NEW_DIR [MORE_DIRS ...] [--scenario case2]
+        [--dtype float64] [--batch 4096] [--rounds 10] [--isa AVX2]
 
-``OLD_DIR`` and ``NEW_DIR`` are two ``jaxlos/`` package folders (e.g. one from
-``git worktree add``). Each is imported under its own name, compiled once, and the two
-are timed alternately, so that the host's slow and fast phases (up to 20% on a shared
-2-core machine) fall on both: the figure to quote is the median of the paired time
-ratios. Runs with the ``jaxlos`` command's XLA settings.
+Each ``DIR`` is a ``jaxlos/`` package folder, e.g. from
+``mkdir old && git archive COMMIT jaxlos | tar -x -C old`` (then ``old/jaxlos``). Each is
+imported under its own name, compiled once, and all are timed in turn, round after
+round, so that the host's slow and fast phases (up to 20% on a shared 2-core machine)
+fall on all: the figure to quote is the median of the per-round time ratios to the
+first. Runs with the ``jaxlos`` command's XLA settings; ``--isa AVX2`` compiles for
+AVX2 only (``--xla_cpu_max_isa``), as on a CPU without AVX-512.
 """
 
 import argparse
 import importlib
+import os
 import shutil
 import sys
 import tempfile
@@ -25,20 +28,25 @@ SCENARIOS = {"case2": ("case2.toml", {}), "case1": ("case1.toml", {}),
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("old")
-    ap.add_argument("new")
+    ap.add_argument("builds", nargs="+", metavar="DIR")
     ap.add_argument("--scenario", default="case2", choices=sorted(SCENARIOS))
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--isa", choices=("AVX2", "AVX512"), help="most the code may use")
     args = ap.parse_args(argv)
+    if len(args.builds) < 2:
+        ap.error("give two builds or more")
 
+    if args.isa:
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_max_isa={args.isa}"
     sys.path.insert(0, str(ROOT))
     from jaxlos import use_fast_cpu
 
     use_fast_cpu()
     tmp = Path(tempfile.mkdtemp())
-    for name, src in (("build_old", args.old), ("build_new", args.new)):
+    names = [f"build_{i}" for i in range(len(args.builds))]
+    for name, src in zip(names, args.builds):
         shutil.copytree(src, tmp / name)  # relative imports only: any name works
     sys.path.insert(0, str(tmp))
     import jax
@@ -50,7 +58,7 @@ def main(argv=None):
     n_rate = max(32, int(round(4e6 / (2 * args.batch) / 32)) * 32)
     horizon = n_rate / 10000
     calls = {}
-    for name in ("build_old", "build_new"):
+    for name in names:
         pkg = importlib.import_module(name)
         overrides = {**over, "sim.horizon": horizon, "metrics.steady_start": horizon / 2}
         params = pkg.load_config(ROOT / "configs" / path, overrides)
@@ -66,12 +74,14 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(batch))
             seconds[name].append(time.perf_counter() - t0)
-    for name, (_, _, steps) in calls.items():
-        t = np.asarray(seconds[name])
-        print(f"{name}: {steps / np.median(t):.3g} variant-steps/s (best {steps / t.min():.3g})")
-    ratio = np.median(np.asarray(seconds["build_old"]) / np.asarray(seconds["build_new"]))
-    print(f"{args.scenario} {args.dtype} B={args.batch}: new is {100 * (ratio - 1):+.1f}% "
-          f"faster (median of {args.rounds} paired ratios)")  # fmt: skip
+    first = np.asarray(seconds[names[0]])
+    print(f"{args.scenario} {args.dtype} B={args.batch} isa={args.isa or 'native'}, "
+          f"median of {args.rounds} paired ratios to {args.builds[0]}:")  # fmt: skip
+    for name, src in zip(names, args.builds):
+        t, steps = np.asarray(seconds[name]), calls[name][2]
+        ratio = np.median(first / t)
+        print(f"{src}: {steps / np.median(t):.3g} variant-steps/s (best {steps / t.min():.3g}), "
+              f"{100 * (ratio - 1):+.1f}% faster")
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -5,7 +5,9 @@
 
 - variant-steps/s of `jaxlos.simulate_batch` at batch 1, 64, 1024, 4096, 16384, float64
   and float32, for Case 2 (pitch loop, prescribed yaw), Case 1 (cross-coupling, mass
-  unbalance) and the closed-loop 2-DOF mode (Case 1 with both axes driven);
+  unbalance) and the closed-loop 2-DOF mode (Case 1 with both axes driven); with the
+  command's settings, the same held to AVX2 (what a CPU without AVX-512 runs), and XLA's
+  defaults;
 - the same Case 2 loop in numpy (vectorized over the batch) and in plain Python (one
   variant), with the check that the numpy loop gives jaxlos' numbers;
 - the cost of a gradient over the six SOSMC+FTDO gains: forward mode and checkpointed
@@ -40,8 +42,11 @@ SCENARIOS = ("case2", "case1", "two_axis")
 # Two settings of XLA, measured side by side: the one the ``jaxlos`` command starts with
 # (`jaxlos.use_fast_cpu`: each while loop one kernel, one CPU device per core with
 # the batch split over them) and XLA's defaults, which code importing jaxlos gets unless
-# it sets XLA_FLAGS itself.
-SETTINGS = ("jaxlos", "default")
+# it sets XLA_FLAGS itself. "jaxlos AVX2" is the command's settings with the code
+# generator held to AVX2 (``--xla_cpu_max_isa``): what a CPU without AVX-512 (most laptops,
+# many servers) runs, measured on any x86 machine.
+AVX2 = "jaxlos AVX2"
+SETTINGS = ("jaxlos", AVX2, "default")
 # The command's settings with XLA's multi-output fusion on as well, for the gradient cost
 # only: forward mode is much faster with it, reverse mode much slower, and the command
 # leaves it off (benchmarks/README.md, "XLA settings").
@@ -64,6 +69,8 @@ def xla_flags(setting: str) -> str:
     from jaxlos._fast_cpu import fast_xla_flags
 
     flags = fast_xla_flags({})
+    if setting == AVX2:
+        flags += " --xla_cpu_max_isa=AVX2"
     if setting == MOF:
         one_kernel = "xla_cpu_small_while_loop_byte_threshold=1000000000"
         flags = flags.replace(one_kernel, one_kernel + ",xla_cpu_use_multi_output_fusion=true")
@@ -79,8 +86,8 @@ def plan(quick: bool, full: bool):
         for scenario in SCENARIOS:
             for dtype in ("float64", "float32"):
                 main = (scenario, dtype) == ("case2", "float64")
-                if setting == "default" and not (scenario == "case2" or dtype == "float64"):
-                    continue  # XLA's defaults: Case 2 and the float64 loops
+                if setting != "jaxlos" and not (scenario == "case2" or dtype == "float64"):
+                    continue  # XLA's defaults and AVX2: Case 2 and the float64 loops
                 if quick:
                     batches = (1024, 4096) if main else (4096,)
                 else:
@@ -89,7 +96,7 @@ def plan(quick: bool, full: bool):
                           reps=reps, xla_flags=xla_flags(setting), setting=setting)  # fmt: skip
                 tasks.append((f"throughput {scenario} {dtype} ({setting} XLA settings)",
                               "jaxlos_throughput", kw, 900))  # fmt: skip
-        for dtype in ("float64", "float32"):
+        for dtype in ("float64", "float32") if setting != AVX2 else ():
             batches = (4096,) if quick else (1024, 4096, 16384)
             # 4x longer calls: the whole run_batch call is timed, host-side work included
             kw = dict(dtype=dtype, batches=batches, target=4 * target, reps=reps,
@@ -98,7 +105,7 @@ def plan(quick: bool, full: bool):
                           "gain_grid_throughput", kw, 900))  # fmt: skip
     tasks.append(("numpy and python baselines", "baselines", dict(reps=2 if quick else 3), 600))
     grad = dict(batch=64, n_rate=256, reps=3) if quick else dict(batch=256, n_rate=1024, reps=5)
-    for setting in ("jaxlos",) if quick else (*SETTINGS, MOF):
+    for setting in ("jaxlos",) if quick else ("jaxlos", "default", MOF):
         kw = dict(grad, xla_flags=xla_flags(setting), setting=setting)
         tasks.append((f"gradient cost ({setting} XLA settings)", "gradient_cost", kw, 900))
     # 0.5 s and 2 s at 10 kHz; fewer variants for 2 s to keep the suite near 10 minutes.
@@ -181,6 +188,7 @@ def _sci(x):
 
 SETTING_TITLE = {
     "jaxlos": 'as the jaxlos command runs it (XLA_FLAGS="{flags}")',
+    AVX2: 'as the jaxlos command runs it, code for AVX2 only (XLA_FLAGS="{flags}")',
     "default": "with XLA's default settings (code importing jaxlos, XLA_FLAGS unset)",
 }
 
@@ -287,7 +295,7 @@ def tables(results) -> str:
     lines += user_process_table(results.get("user_process", []))
     if not results["throughput"] and not results.get("gradient"):
         return "\n".join(lines)  # --only ran none of the targets' measurements
-    lines += ["Targets (issue 5):", ""]
+    lines += ["Targets:", ""]
     if results.get("quick"):
         lines += [
             "(`--quick`: calls of 1e6 variant-steps, a few milliseconds each, so the cost of a "
