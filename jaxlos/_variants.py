@@ -50,6 +50,11 @@ def batch(params: Params, size: int, reference: Params | None = None) -> Params:
     Raises ValueError naming the leaf when a leaf holds one value per variant but no
     ``reference`` says so, or when its variants are not ``size``.
     """
+    what = f"batch: expected size = an integer >= 1 (the variant count), got {size!r}"
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)):
+        raise TypeError(what)
+    if size < 1:
+        raise ValueError(what)
     if reference is None:
         _check_one_variant(params)
         return jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (size,) + np.shape(x)), params)
@@ -225,6 +230,15 @@ def load_batch(config, values: dict, overrides=None, source=None, size=None) -> 
     if isinstance(config, (str, Path)):
         source = source or str(config)
         config = read_toml(config)
+    if not isinstance(config, dict):
+        raise TypeError(f"load_batch: expected a config path or table (dict), got "
+                        f"{type(config).__name__}")  # fmt: skip
+    for name, arg in (("values", values), ("overrides", overrides or {})):
+        if not isinstance(arg, dict):
+            raise TypeError(f"load_batch: expected {name} as a dict of config key -> value, "
+                            f"got {type(arg).__name__}")  # fmt: skip
+    if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))):
+        raise TypeError(f"load_batch: expected size = None or an integer, got {size!r}")
     source = source or "<dict>"
     table = merge(config, overrides or {}, source)
     values = dict(values)
