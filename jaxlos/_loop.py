@@ -17,6 +17,7 @@ import numpy as np
 
 from . import _anchor as anchor
 from . import _devices, _metrics, _motor, _params, _plant, _signals
+from ._config import params_from_dict
 from ._fast import log_positive, sin_cos
 from ._params import SITES, Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
@@ -356,8 +357,6 @@ def _one_variant_ranks(mode, pitch, yaw, leaves):
     """The rank of each leaf of one variant of that structure (the default config's), or
     None where its leaves do not line up with ``leaves`` of the caller's (a user's own
     pytree with other leaves: left to jax)."""
-    from ._config import params_from_dict  # _config builds Params: import it late
-
     table = {"sim": {"mode": mode}, "pitch": {"controller": pitch}, "yaw": {"controller": yaw}}
     ranks = tuple(np.ndim(x) for x in jax.tree_util.tree_leaves(params_from_dict(table)))
     return ranks if len(ranks) == leaves else None

@@ -273,6 +273,11 @@ def cast(params: Params, dtype) -> Params:
     return jax.tree_util.tree_map(f, params)
 
 
+def _leaf_name(path) -> str:
+    """A leaf's dotted name in a params pytree (``pitch.gains.k1``), for messages."""
+    return jax.tree_util.keystr(path, simple=True, separator=".")
+
+
 __all__ = [
     "Params", "Sim", "Smoothing", "SITES", "Plant", "Axis", "Base", "cast", "with_values",
     "MODES",

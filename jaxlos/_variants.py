@@ -23,7 +23,7 @@ import numpy as np
 from . import _signals
 from ._config import ConfigError, _Reader, merge, params_from_dict, read_toml, set_key
 from ._devices import chunk_size
-from ._params import Params
+from ._params import Params, _leaf_name
 from ._signals import Signal
 
 # The top-level tables of a scenario config: a batch key lies in one of them.
@@ -70,10 +70,6 @@ def batch(params: Params, size: int, reference: Params | None = None) -> Params:
             ) from None
 
     return jax.tree_util.tree_map_with_path(grow, params, reference)
-
-
-def _leaf_name(path) -> str:
-    return jax.tree_util.keystr(path, simple=True, separator=".")
 
 
 def _check_one_variant(params: Params):
