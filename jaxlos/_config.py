@@ -126,18 +126,21 @@ def _is_numeric(value):
     return isinstance(value, np.ndarray) and value.dtype.kind in "iuf"
 
 
-def _check_inertia(r: _Reader, name, J):
+def _check_inertia(r: _Reader, name, J, accepted=False):
     """Symmetric positive definite, else an error; a warning if it could not be a real
-    rigid body (principal moments break the triangle inequality, as the paper's Case 1)."""
+    rigid body (principal moments break the triangle inequality, as the paper's Case 1),
+    unless the config accepts that (``plant.accept_non_rigid_inertia``)."""
     if not np.allclose(J, J.T, atol=1e-12):
         raise r.error(name, "a symmetric inertia matrix", J.tolist())
     eig = np.linalg.eigvalsh(J)
     if eig[0] <= 0:
         raise r.error(name, "a positive definite inertia matrix", f"eigenvalues {eig.tolist()}")
-    if eig[0] + eig[1] < eig[2]:
+    if eig[0] + eig[1] < eig[2] and not accepted:
         warnings.warn(
             f"{r.source}: key '{r.key(name)}': principal moments {np.round(eig, 5).tolist()} "
-            "break the triangle inequality (no real rigid body has them); accepted as given",
+            "break the triangle inequality (no real rigid body has them); accepted as given "
+            f"(set {r.key('accept_non_rigid_inertia')} = true to accept it without this "
+            "warning)",
             stacklevel=2,  # one location: shown once per session
         )
 
@@ -292,10 +295,11 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
     dJ_A = p.matrix3("dJ_A", ZERO3)
     J_K_nom = p.matrix3("J_K_nominal", J_K_NOMINAL)
     dJ_K = p.matrix3("dJ_K", ZERO3)
-    _check_inertia(p, "J_A_nominal", J_A_nom)
-    _check_inertia(p, "J_K_nominal", J_K_nom)
-    _check_inertia(p, "dJ_A", J_A_nom + dJ_A)
-    _check_inertia(p, "dJ_K", J_K_nom + dJ_K)
+    accepted = p.boolean("accept_non_rigid_inertia", False)
+    _check_inertia(p, "J_A_nominal", J_A_nom, accepted)
+    _check_inertia(p, "J_K_nominal", J_K_nom, accepted)
+    _check_inertia(p, "dJ_A", J_A_nom + dJ_A, accepted)
+    _check_inertia(p, "dJ_K", J_K_nom + dJ_K, accepted)
     plant = Plant(J_A_nom, dJ_A, J_K_nom, dJ_K, p.number("inertia_scale", 1.0, positive=True))
     p.done()
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 import jaxlos
 from jaxlos import _signals
@@ -25,8 +26,7 @@ def _value(sig, t):
 
 
 def test_case1_is_the_paper_case1():
-    with pytest.warns(UserWarning):
-        p = jaxlos.load_config(CASE1)
+    p = jaxlos.load_config(CASE1)
     J_AN = np.diag([0.0835, 0.125035, 0.0835])
     dJ_A = np.array(
         [[0.0148, -0.0329, -0.0468], [-0.0329, 0.0245, 0.0375], [-0.0468, 0.0375, 0.0185]]
@@ -213,18 +213,40 @@ def test_inertia_not_symmetric_positive_definite(expect_error, text, key, expect
     expect_error(text, key, expected)
 
 
-def test_case1_inertia_warns_triangle_inequality(compile_log):
-    """The paper's J_AN + dJ_A is positive definite but no rigid body: a warning naming
-    the file and the key, and the case still loads."""
+def test_case1_inertia_is_a_documented_acceptance_not_a_warning(tmp_path, compile_log):
+    """The paper's J_AN + dJ_A is positive definite but no rigid body: the shipped Case 1
+    accepts it in its config (a decision documented in docs/model.md) and loads without a
+    warning; a config of one's own with the same inertia and no such key gets a warning
+    naming the file and the key, and what to set; both load the same inertia."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        shipped = jaxlos.load_config(CASE1)
+    table = jaxlos.read_toml(CASE1)
+    assert table["plant"].pop("accept_non_rigid_inertia") is True
+    own = tmp_path / "my_case1.toml"
+    own.write_text(tomli_w.dumps(table))
     with pytest.warns(UserWarning) as record:
-        p = jaxlos.load_config(CASE1)
+        p = jaxlos.load_config(own)
     msgs = [str(w.message) for w in record]
     assert any(
-        str(CASE1) in m and "'plant.dJ_A'" in m and "triangle inequality" in m for m in msgs
-    ), msgs
+        str(own) in m and "'plant.dJ_A'" in m and "triangle inequality" in m
+        and "plant.accept_non_rigid_inertia = true" in m for m in msgs
+    ), msgs  # fmt: skip
     eig = np.linalg.eigvalsh(np.asarray(p.plant.J_A))
     assert eig[0] > 0 and eig[0] + eig[1] < eig[2]  # what the warning says is true
+    np.testing.assert_array_equal(np.asarray(shipped.plant.J_A), np.asarray(p.plant.J_A))
     assert len(compile_log) == 0
+
+
+def test_default_tuning_job_prepares_without_a_warning():
+    """The main job's preparation (its scenarios' configs, Case 1 among them, drawn and
+    loaded) warns of nothing: a shipped config's decisions are in the docs, not warnings."""
+    from jaxlos import tuning
+
+    job = tuning.load_job(tuning.DEFAULT_JOB)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tuning.prepare(job)
 
 
 SAMPLING = [
