@@ -3,8 +3,10 @@
 ``jaxlos tune`` without jaxlos importing it."""
 
 import argparse
+import os
 import sys
 from importlib.metadata import entry_points
+from pathlib import Path
 
 from ._fast_cpu import use_fast_cpu
 
@@ -28,15 +30,44 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxlos",
         description="Simulate, tune and sweep a two-axis LOS stabilized gimbal.",
     )
+    parser.add_argument(
+        "--no-cache", action="store_true",
+        help="compile everything afresh: do not read or write the compilation cache "
+        f"({cache_dir()}, or $JAXLOS_CACHE_DIR), which lets a second run skip compiling",
+    )  # fmt: skip
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for ep in sorted(entry_points(group="jaxlos.commands"), key=lambda e: e.name):
         ep.load()(sub)
     return parser
 
 
+def cache_dir() -> Path:
+    """Where the command keeps compiled kernels between runs: ``$JAXLOS_CACHE_DIR``, else
+    ``jaxlos`` in the user's cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``)."""
+    if os.environ.get("JAXLOS_CACHE_DIR"):
+        return Path(os.environ["JAXLOS_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxlos"
+
+
+def use_cache(path: Path):
+    """JAX's persistent compilation cache in ``path``: a kernel compiled once, for this
+    machine, jax version and XLA settings, is read back instead of compiled again. Every
+    kernel is kept (the loop's take seconds; the small ones cost little to keep)."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 def run(argv=None) -> int:
-    """Parse and run a command in this process (jax config left as the caller set it)."""
-    args = build_parser().parse_args(argv)
+    """Parse and run a command in this process (jax config left as the caller set it:
+    no compilation cache unless the caller turned it on)."""
+    return _run(build_parser().parse_args(argv))
+
+
+def _run(args) -> int:
     try:
         return args.func(args) or 0
     except ValueError as e:  # ConfigError and OutDirError are ValueErrors
@@ -58,12 +89,16 @@ def main(argv=None) -> int:
     """Console-script entry point. The command line is an application, so it runs in
     float64 unless a command casts down, with the fast XLA settings (`jaxlos.use_fast_cpu`;
     jaxlos the library changes neither jax.config nor XLA_FLAGS unless asked). XLA reads
-    XLA_FLAGS when its first backend starts, which no import does."""
+    XLA_FLAGS when its first backend starts, which no import does. Compiled kernels are
+    kept between runs (`use_cache`) unless ``--no-cache``."""
     use_fast_cpu()
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    return run(argv)
+    args = build_parser().parse_args(argv)  # imports the commands; computes nothing
+    if not args.no_cache:
+        use_cache(cache_dir())
+    return _run(args)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,12 @@ except ModuleNotFoundError as e:
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
+# The `jaxlos` commands the tests start keep their compilation cache here, not in the
+# user's (set JAXLOS_CACHE_DIR to share one between test runs).
+if "JAXLOS_CACHE_DIR" not in os.environ:
+    import tempfile  # noqa: E402
+
+    os.environ["JAXLOS_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxlos-test-cache-")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 

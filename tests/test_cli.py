@@ -109,3 +109,41 @@ def test_reproduce_writes_figures_and_claims(tmp_path):
     assert set(data["noise_free"]["case1"]) == {"pid", "smc", "ftc", "sosmc_ftdo"}
     text = (out / "metrics.md").read_text()
     assert "lowest steady RMS rate error" in text
+
+
+CACHED = """
+import sys, jax
+from jaxlos import cli
+rc = cli.main(sys.argv[1:])
+print("CACHE", jax.config.jax_compilation_cache_dir)
+sys.exit(rc)
+"""
+
+
+@pytest.mark.slow
+def test_the_command_keeps_its_compiles_unless_no_cache(tmp_path):
+    """The `jaxlos` command keeps compiled kernels in its cache folder (JAXLOS_CACHE_DIR
+    here), so a second run reads them back; ``--no-cache`` neither reads nor writes it.
+    The library alone turns nothing on (`cli.run` leaves jax.config as it is)."""
+    assert cli.cache_dir().name  # a folder of its own, from the environment
+    cache = tmp_path / "cache"
+    env = {**os.environ, "JAXLOS_CACHE_DIR": str(cache)}
+    env.pop("XLA_FLAGS", None)
+    args = ["simulate", "configs/case2.toml", "--controller", "pid", *SHORT]
+
+    def run(*flags, out):
+        cmd = [sys.executable, "-c", CACHED, *flags, *args, "--out", str(out)]
+        proc = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True,
+                              timeout=600)  # fmt: skip
+        return proc.stdout
+
+    assert "CACHE None" in run("--no-cache", out=tmp_path / "a")
+    assert not cache.exists() or not any(cache.iterdir())
+    assert f"CACHE {cache}" in run(out=tmp_path / "b")
+    kept = sorted(p.name for p in cache.iterdir())
+    assert kept  # the loop's kernel among them
+    run(out=tmp_path / "c")  # read back: nothing new to keep
+    assert sorted(p.name for p in cache.iterdir()) == kept
+    import jax
+
+    assert jax.config.jax_compilation_cache_dir is None  # this process: never turned on
