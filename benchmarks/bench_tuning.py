@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def heldout_curve(problem, result):
     """``[(elapsed_s, held-out objective of the result so far)]`` for one run."""
-    from jaxlos.tuning._train import initial_scores
+    from jaxlos.tuning._runner import initial_scores
 
     tuned = problem.tuned
     rows = [r for r in result.history if r.get("exact", "") != ""]
@@ -170,7 +170,7 @@ def probe_memory(horizon: float, mode: str):
     ``mode`` "forward", "reverse" (checkpointed blocks) or "reverse_plain" (jax.grad
     through the plain scan: compiled only, to read the footprint it would need)."""
     from jaxlos.tuning import _grad
-    from jaxlos.tuning._train import initial_scores
+    from jaxlos.tuning._runner import initial_scores
 
     from jaxlos import tuning
 

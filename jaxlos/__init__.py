@@ -1,29 +1,24 @@
-"""jaxlos: a vectorized, differentiable simulator of a two-axis LOS stabilized platform."""
+"""jaxlos: a vectorized, differentiable simulator of a two-axis LOS stabilized platform.
 
-from importlib.metadata import PackageNotFoundError, version
+The names here (``__all__``) are the public API. Plumbing shared by jaxlos' own commands
+lives in `jaxlos.internal`, with no stability promise.
+"""
+
+from importlib import metadata as _metadata
 
 from . import controllers as controllers
 from . import sweep as sweep
 from ._config import ConfigError as ConfigError
-from ._config import ConfigReader as ConfigReader
 from ._config import load_config as load_config
 from ._config import merge as merge
 from ._config import params_from_dict as params_from_dict
 from ._config import read_toml as read_toml
-from ._config import set_key as set_key
-from ._config import split_key as split_key
 from ._devices import map_variants as map_variants
-from ._devices import spread as spread
 from ._fast_cpu import SlowSettingsWarning as SlowSettingsWarning
 from ._fast_cpu import use_fast_cpu as use_fast_cpu
-from ._gimbal import gimbal_rates as gimbal_rates
 from ._gimbal import joint_accelerations as joint_accelerations
 from ._gimbal import kinetic_energy as kinetic_energy
 from ._gimbal import pitch_acceleration as pitch_acceleration
-from ._io import atomic_write as atomic_write
-from ._io import claim_out_dir as claim_out_dir
-from ._io import write_json as write_json
-from ._io import write_npz as write_npz
 from ._loop import LoopState as LoopState
 from ._loop import SimResult as SimResult
 from ._loop import StepInputs as StepInputs
@@ -51,23 +46,26 @@ from ._params import with_values as with_values
 from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
 from ._signals import Signal as Signal
-from ._sizes import MAX_VARIANT_STEPS as MAX_VARIANT_STEPS
-from ._sizes import MAX_VARIANTS as MAX_VARIANTS
-from ._sizes import SizeError as SizeError
-from ._sizes import check_size as check_size
-from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
-from ._variants import Chunk as Chunk
-from ._variants import Draw as Draw
-from ._variants import Group as Group
-from ._variants import chunk_size as chunk_size
-from ._variants import draw_values as draw_values
-from ._variants import group_by_structure as group_by_structure
 from ._variants import load_batch as load_batch
-from ._variants import parse_draw as parse_draw
-from ._variants import plan_chunks as plan_chunks
-from ._variants import split_chunks as split_chunks
+
+__all__ = [
+    # configs and parameters
+    "ConfigError", "load_config", "load_batch", "params_from_dict", "read_toml", "merge",
+    "find_config", "shipped_configs", "Params", "Smoothing", "Motor", "Signal", "SITES",
+    "batch", "cast", "with_values",
+    # simulation: the loop, its step and metrics
+    "simulate", "simulate_batch", "map_variants", "step", "make_step", "step_inputs",
+    "init_state", "init_metrics", "update_metrics", "finalize_metrics", "LoopState",
+    "SimResult", "StepInputs", "StepOutputs", "METRICS", "SITE_METRICS",
+    # physics and numerics
+    "joint_accelerations", "kinetic_energy", "pitch_acceleration", "sign", "spow",
+    # speed
+    "use_fast_cpu", "SlowSettingsWarning",
+    # subpackages
+    "controllers", "sweep",
+]  # fmt: skip
 
 try:
-    __version__ = version("jaxlos")
-except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = _metadata.version("jaxlos")
+except _metadata.PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0"

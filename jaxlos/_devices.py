@@ -64,10 +64,10 @@ def multi_output_fusion() -> bool:
     return "xla_cpu_use_multi_output_fusion=true" in os.environ.get("XLA_FLAGS", "").lower()
 
 
-def chunk_size(size: int) -> int:
+def pass_size(size: int) -> int:
     """Variants per pass of the loop for a batch of ``size`` (``size``: one pass): as few
     passes as keep each at most `CHUNK_PER_DEVICE` per device, balanced by the variants
-    layer's planner (`jaxlos.chunk_size`: a multiple of the device count)."""
+    layer's planner (`jaxlos.internal.chunk_size`: a multiple of the device count)."""
     from ._variants import chunk_size as balanced
 
     n_dev = jax.local_device_count()
@@ -79,7 +79,7 @@ def chunk_size(size: int) -> int:
 
 def map_variants(fn, tree, in_axes=0):
     """``jax.vmap(fn, in_axes=(in_axes,))(tree)``, spread over the devices (`spread`), in
-    passes of `chunk_size` variants one after the other (``jax.lax.map``).
+    passes of `pass_size` variants one after the other (``jax.lax.map``).
 
     ``in_axes`` is 0 or, per leaf of ``tree``, 0 (one value per variant) or None (one
     value for all). A batch that is not a multiple of the chunk is padded with copies of
@@ -110,7 +110,7 @@ def _map_variants(fn, treedef, axes, leaves):
         return jax.vmap(one)(*spread(batch, batch[0].shape[0]))
 
     batch = [leaves[i] for i in mapped]
-    chunk = chunk_size(size)
+    chunk = pass_size(size)
     if chunk == size:
         return run(batch)
     n = -(-size // chunk)

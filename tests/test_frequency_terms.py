@@ -46,9 +46,9 @@ def problem(job_path):
 def evaluator(problem):
     ev = problem.evaluator("train")
     theta0 = problem.tuned.init_theta()
-    values = ev.population_values(theta0[None], 0.0)
-    ev.set_scales_from([v[0] for v in values])
-    ev.set_widths_from([v[0] for v in ev.last_sites])
+    values, sites = ev.population(theta0[None], 0.0)
+    ev.scales = ev.scales_from([v[0] for v in values])
+    ev.widths = ev.widths_from([s[0] for s in sites])
     return ev
 
 

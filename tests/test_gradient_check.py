@@ -8,7 +8,7 @@ import jax
 import pytest
 from _tuning_job import write_job
 from jaxlos.tuning import _check
-from jaxlos.tuning._train import initial_scores
+from jaxlos.tuning._runner import initial_scores
 
 from jaxlos import SITES, tuning
 

@@ -120,7 +120,7 @@ variants, short = json.loads(sys.argv[2]), json.loads(sys.argv[3])
 arrays = {k: np.asarray(v) for k, v in variants.items()}
 params = jaxlos.params_from_dict(jaxlos.merge(jaxlos.read_toml(case), {**short, **arrays}), case)
 size = len(variants["sim.seed"])
-assert _devices.chunk_size(size) == int(sys.argv[7]), _devices.chunk_size(size)
+assert _devices.pass_size(size) == int(sys.argv[7]), _devices.pass_size(size)
 batched = jaxlos.batch(params, size, jaxlos.load_config(case, short))
 result = jaxlos.simulate_batch(batched)
 m = result.metrics["pitch"]
@@ -179,11 +179,11 @@ def test_pass_sizes(monkeypatch):
     monkeypatch.setattr(_devices, "CHUNK_PER_DEVICE", 128)
     monkeypatch.setattr(_devices, "MIN_PASSES", 4)
     monkeypatch.setattr(_devices, "loops_are_one_kernel", lambda: False)
-    assert _devices.chunk_size(100_000) == 100_000
+    assert _devices.pass_size(100_000) == 100_000
     monkeypatch.setattr(_devices, "loops_are_one_kernel", lambda: True)
     n_dev = jax.device_count()
     for size in (1, 511 * n_dev, 512 * n_dev, 1000 * n_dev, 1025 * n_dev + 1, 100_000):
-        chunk = _devices.chunk_size(size)
+        chunk = _devices.pass_size(size)
         if size < 4 * 128 * n_dev:
             assert chunk == size
             continue
@@ -191,7 +191,7 @@ def test_pass_sizes(monkeypatch):
         assert chunk % n_dev == 0 and chunk <= 128 * n_dev
         assert passes == -(-size // (128 * n_dev))  # as few passes as fit
         assert passes * chunk - size < passes * n_dev  # padding
-    assert _devices.chunk_size(1000 * n_dev) == 125 * n_dev
+    assert _devices.pass_size(1000 * n_dev) == 125 * n_dev
 
 
 def test_batch_does_not_recompile_for_new_values(batch_run, compile_log):

@@ -189,11 +189,11 @@ def test_draw_variants_and_run_batch():
         "plant.inertia_scale": {"dist": "log_uniform", "low": 0.5, "high": 2.0},
         "pitch.load_torque.const": {"dist": "normal", "mean": 0.35, "std": 0.05},
     }
-    values = jaxlos.draw_values(draws, 4, seed=7)
+    values = sweep.draw_values(draws, 4, seed=7)
     assert np.all((values["plant.inertia_scale"] >= 0.5) & (values["plant.inertia_scale"] <= 2))
     np.testing.assert_array_equal(
         values["pitch.load_torque.const"],
-        jaxlos.draw_values(draws, 4, seed=7)["pitch.load_torque.const"],
+        sweep.draw_values(draws, 4, seed=7)["pitch.load_torque.const"],
     )
     params = jaxlos.load_batch(CASE2, values, overrides=BASE)
     np.testing.assert_array_equal(params.plant.inertia_scale, values["plant.inertia_scale"])

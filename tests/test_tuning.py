@@ -39,8 +39,9 @@ def problem(job):
 def evaluator(problem):
     ev = problem.evaluator()
     theta0 = problem.tuned.init_theta()
-    ev.set_scales_from([v[0] for v in ev.population_values(theta0[None], 0.0)])
-    ev.set_widths_from([v[0] for v in ev.last_sites])
+    values, sites = ev.population(theta0[None], 0.0)
+    ev.scales = ev.scales_from([v[0] for v in values])
+    ev.widths = ev.widths_from([s[0] for s in sites])
     return ev
 
 
@@ -126,10 +127,10 @@ def test_gradient_finite_where_the_sliding_variable_is_zero(tmp_path):
     problem = tuning.prepare(job)
     ev = problem.evaluator()
     theta = problem.tuned.init_theta()
-    values = ev.population_values(theta[None], 0.0)
+    values, sites = ev.population(theta[None], 0.0)
     assert np.all(np.asarray(values[0])[..., 0] == 0.0)  # rms error exactly 0: s == 0
     ev.scales = [jnp.ones_like(values[0][0])]
-    ev.set_widths_from([v[0] for v in ev.last_sites])
+    ev.widths = ev.widths_from([s[0] for s in sites])
     assert ev.widths_by_scenario()["case2"]["sliding"] == 0.0  # so its width is 0 too
     for eps in (0.0, 1e-8, 1.0):
         loss, grad = ev.value_and_grad(theta, eps)
@@ -142,7 +143,7 @@ def test_short_run_lowers_the_objective_within_bounds(tmp_path):
     path = write_job(tmp_path / "bounded.toml", gains=gains)
     job = tuning.load_job(path)
     problem = tuning.prepare(job)
-    result = run_grad(job, problem, tmp_path / "out", progress=False)
+    result = run_grad(problem, tmp_path / "out", progress=False)
     gains = problem.tuned.as_dict(problem.tuned.from_theta(result.theta))
     assert result.exact_final < 0.9 * result.exact_initial
     lower, upper = problem.tuned.bounds()
@@ -154,7 +155,7 @@ def test_short_run_lowers_the_objective_within_bounds(tmp_path):
 
 def test_screen_starts_from_the_best_scored_candidate(job, problem, tmp_path):
     screened = replace(job, optimizer=replace(job.optimizer, screen=4, steps=1))
-    result = run_grad(screened, problem, tmp_path / "out", progress=False)
+    result = run_grad(replace(problem, job=screened), tmp_path / "out", progress=False)
     s = result.screen
     assert s["candidates"] == 4 and s["best"] <= s["initial"]
     start = problem.tuned.to_theta([s["best_gains"][n] for n in problem.tuned.names])
@@ -168,7 +169,8 @@ def test_worse_exact_point_sends_the_run_back_to_the_best(job, problem, tmp_path
     the run returns to the best gains so far (and keeps them as its result)."""
     o = replace(job.optimizer, learning_rate=3.0, clip_norm=1e9, schedule="constant",
                 steps=3, eval_every=1, checkpoint_every=3, screen=1)  # fmt: skip
-    result = run_grad(replace(job, optimizer=o), problem, tmp_path / "out", progress=False)
+    result = run_grad(replace(problem, job=replace(job, optimizer=o)), tmp_path / "out",
+                      progress=False)  # fmt: skip
     assert result.restarts, [row["exact"] for row in result.history]
     names = problem.tuned.names
     best, best_gains = result.exact_initial, problem.tuned.as_dict(problem.tuned.from_theta(
@@ -205,13 +207,13 @@ def _comparable(history):
 @pytest.mark.parametrize("method", ["grad", "cmaes"])
 def test_resume_gives_the_uninterrupted_result(job, problem, tmp_path, method):
     run = {"grad": run_grad, "cmaes": run_cmaes}[method]
-    whole = run(job, problem, tmp_path / "whole", progress=False)
+    whole = run(problem, tmp_path / "whole", progress=False)
     part = tmp_path / "part"
     with pytest.raises(Interrupt):  # killed after step 3; the last checkpoint is step 2
-        run(job, problem, part, progress=False, on_step=_stop_after(3))
-    meta, _ = _checkpoint.load(part, job, method, tune_module.SHAPES[method](job, problem))
+        run(problem, part, progress=False, on_step=_stop_after(3))
+    meta, _ = _checkpoint.load(part, job, method, tune_module.SHAPES[method](problem))
     assert meta["step"] == 2
-    resumed = run(job, problem, part, resume=True, progress=False)
+    resumed = run(problem, part, resume=True, progress=False)
     np.testing.assert_array_equal(resumed.theta, whole.theta)
     assert _comparable(resumed.history) == _comparable(whole.history)
     assert resumed.variant_steps == whole.variant_steps
@@ -294,20 +296,20 @@ def _checkpoint_arrays(job, method) -> dict:
     """Arrays of the shapes a checkpoint of ``method`` holds for ``job``."""
     problem = tuning.prepare(job)
     return {name: np.zeros(shape or (3,)) for name, shape in
-            tune_module.SHAPES[method](job, problem).items()}  # fmt: skip
+            tune_module.SHAPES[method](problem).items()}  # fmt: skip
 
 
 def test_cmaes_draws_from_the_job_seed_alone(job, problem, tmp_path):
     """pycma samples from a generator seeded by the job, never numpy's global state."""
     np.random.seed(1)
     before = np.random.get_state()[1].copy()
-    first = run_cmaes(job, problem, tmp_path / "first", progress=False)
+    first = run_cmaes(problem, tmp_path / "first", progress=False)
     np.testing.assert_array_equal(np.random.get_state()[1], before)  # left alone
     np.random.seed(2)
-    again = run_cmaes(job, problem, tmp_path / "again", progress=False)
+    again = run_cmaes(problem, tmp_path / "again", progress=False)
     assert _comparable(again.history) == _comparable(first.history)
     reseeded = replace(job, train=replace(job.train, seed=job.train.seed + 1))
-    other = run_cmaes(reseeded, problem, tmp_path / "other", progress=False)
+    other = run_cmaes(replace(problem, job=reseeded), tmp_path / "other", progress=False)
     assert [r["sigma"] for r in other.history] != [r["sigma"] for r in first.history]
 
 
@@ -323,7 +325,7 @@ def test_non_finite_step_is_skipped_and_never_the_result(job, problem, tmp_path,
         return loss, grad
 
     monkeypatch.setattr(tuning.Evaluator, "value_and_grad", flaky)
-    result = run_grad(job, problem, tmp_path / "out", progress=False)
+    result = run_grad(problem, tmp_path / "out", progress=False)
     assert result.skipped == [2]
     h = result.history
     assert h[1]["skipped"] == 1 and h[0]["skipped"] == 0
@@ -375,8 +377,7 @@ def test_case1_and_case2_share_one_batch_with_padded_signals(tmp_path):
         {"config": "case2.toml", "train": {"plant.inertia_scale": [0.9, 1.1]}},
     ])  # fmt: skip
     job = tuning.load_job(path)
-    with pytest.warns(UserWarning, match="triangle"):  # Case 1's inertia, as jaxlos warns
-        problem = tuning.prepare(job)
+    problem = tuning.prepare(job)
     (group,) = problem.train.groups  # one compiled structure for both cases
     assert group.scenarios == ("case1", "case2") and group.slices == ((0, 3), (3, 6))
     case2 = replace(job, scenarios=job.scenarios[1:])
@@ -427,7 +428,7 @@ def test_cmaes_can_start_from_the_screen(job, problem, tmp_path):
     the result is at least as good as that candidate, and the report says so."""
     j = replace(job, cmaes=replace(job.cmaes, start="screen", generations=2),
                 optimizer=replace(job.optimizer, screen=4))  # fmt: skip
-    result = run_cmaes(j, problem, tmp_path / "out", progress=False)
+    result = run_cmaes(replace(problem, job=j), tmp_path / "out", progress=False)
     s = result.screen
     assert s is not None and s["candidates"] == 4 and s["best"] <= s["initial"]
     assert result.exact_final <= s["best"]

@@ -75,7 +75,7 @@ def test_alpha_caps_a_biased_gradient_by_its_distance_from_zeroth_order(job):
 
 def test_alpha_order_run_reports_its_mix(job, tmp_path):
     j = replace(job, gradient=replace(job.gradient, estimator="alpha"))
-    result = run_grad(j, tuning.prepare(j), tmp_path / "out", progress=False)
+    result = run_grad(tuning.prepare(j), tmp_path / "out", progress=False)
     alphas = [r["alpha"] for r in result.history]
     assert result.estimator == "alpha" and len(alphas) == j.optimizer.steps
     assert all(0.0 <= a <= 1.0 for a in alphas)
@@ -113,7 +113,7 @@ def test_cmaes_with_gradient_candidates_ranks_them(job, tmp_path, monkeypatch):
     monkeypatch.setattr(cm, "_strategy", lambda *a: strategies.append(make(*a)) or strategies[-1])
     # float32 gains: what pycma is told differs from what it asked unless told as asked
     j = replace(job, dtype="float32", cmaes=replace(job.cmaes, gradient_every=2, generations=4))
-    result = run_cmaes(j, tuning.prepare(j), tmp_path / "out", progress=False)
+    result = run_cmaes(tuning.prepare(j), tmp_path / "out", progress=False)
     assert not strategies[0]._injected_solutions_archive
     ranks = [r["gradient_rank"] for r in result.history]
     assert ranks[1] == ranks[3] == ""  # injected every other generation

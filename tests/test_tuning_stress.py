@@ -181,8 +181,8 @@ def test_report_scores_every_label_on_every_stress_scenario(stressed, tmp_path):
     job, problem = stressed
     theta0 = problem.tuned.init_theta()
     theta = theta0 + 0.4
-    runs = _report.evaluate(job, problem, theta)
-    summary = _report.summarize_stress(job, problem, runs)
+    runs = _report.evaluate(problem, theta)
+    summary = _report.summarize_stress(problem, runs)
     labels = {"initial", "tuned", "pid"}
     assert set(summary["objective"]) == labels
     for name in ("noisy", "both_axes"):
@@ -192,11 +192,11 @@ def test_report_scores_every_label_on_every_stress_scenario(stressed, tmp_path):
         assert s["tuned"]["objective"]["aggregate"] != s["initial"]["objective"]["aggregate"]
     assert "yaw.rms_error_deg_s" in summary["scenarios"]["both_axes"]["initial"]
     # at the initial gains, the tuned label is the initial one
-    same = _report.summarize_stress(job, problem, _report.evaluate(job, problem, theta0))
+    same = _report.summarize_stress(problem, _report.evaluate(problem, theta0))
     for name, s in same["scenarios"].items():
         assert s["tuned"]["objective"] == s["initial"]["objective"], name
     # and the held-out summary does not see the stress runs
-    assert set(_report.summarize(job, problem, runs)["scenarios"]) == {"case2"}
+    assert set(_report.summarize(problem, runs)["scenarios"]) == {"case2"}
 
 
 def test_report_files_show_the_stress_scenarios(stressed, tmp_path):
@@ -204,8 +204,8 @@ def test_report_files_show_the_stress_scenarios(stressed, tmp_path):
     theta = problem.tuned.init_theta() + 0.4
     result = tuning.Result(method="grad", theta=theta, initial_theta=problem.tuned.init_theta(),
                            history=[])  # a finished run, without running one  # fmt: skip
-    runs = _report.evaluate(job, problem, theta)
-    _report.write_report(job, problem, result, runs, tmp_path)
+    runs = _report.evaluate(problem, theta)
+    _report.write_report(problem, result, runs, tmp_path)
     report = json.loads((tmp_path / "report.json").read_text())
     st = report["stress"]
     assert st["settings"]["both_axes"]["gains_on"] == ["pitch", "yaw"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos import ConfigError
+from jaxlos import ConfigError, internal
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE1 = ROOT / "configs" / "case1.toml"
@@ -21,7 +21,7 @@ def test_one_key_syntax_for_merge_and_batches():
     out = jaxlos.merge(table, {"pitch.load_torque.sines.0.amp": 0.7, "sim": {"horizon": 0.1}})
     assert out["pitch"]["load_torque"]["sines"][0]["amp"] == 0.7
     assert out["sim"]["horizon"] == 0.1 and table["pitch"]["load_torque"]["sines"][0]["amp"] != 0.7
-    assert jaxlos.split_key("base.q_deg_s.sines.0.amp") == ["base", "q_deg_s", "sines", 0, "amp"]
+    assert internal.split_key("base.q_deg_s.sines.0.amp") == ["base", "q_deg_s", "sines", 0, "amp"]
     with pytest.raises(ConfigError, match=r"list items by number: 'pitch.load_torque.sines.0.amp'"):
         jaxlos.merge(table, {"pitch.load_torque.sines[0].amp": 0.7})
     with pytest.raises(ConfigError, match="list of 1 entries, so index 2"):
@@ -77,15 +77,15 @@ def test_load_batch_size_mismatch():
 
 
 def test_one_draw_schema():
-    spec = jaxlos.parse_draw("plant.inertia_scale", [0.8, 1.2], "<job>", "train.x")
+    spec = internal.parse_draw("plant.inertia_scale", [0.8, 1.2], "<job>", "train.x")
     assert (spec.dist, spec.args) == ("uniform", (0.8, 1.2))
     table = {"dist": "log_uniform", "low": 0.5, "high": 2.0, "label": "J"}
-    d = jaxlos.parse_draw("plant.inertia_scale", table, "<spec>", "draw.0")
+    d = internal.parse_draw("plant.inertia_scale", table, "<spec>", "draw.0")
     lo, hi = d.widened(2.0).args
     np.testing.assert_allclose([lo, hi], [0.25, 4.0])  # twice as wide in log space
-    values = jaxlos.draw_values([d], 1000, seed=3)["plant.inertia_scale"]
+    values = internal.draw_values([d], 1000, seed=3)["plant.inertia_scale"]
     assert values.min() >= 0.5 and values.max() <= 2.0
-    seeds = jaxlos.parse_draw("sim.seed", {"dist": "integers", "low": 0, "high": 5}, "s", "k")
+    seeds = internal.parse_draw("sim.seed", {"dist": "integers", "low": 0, "high": 5}, "s", "k")
     assert seeds.sample(50, np.random.default_rng(0)).dtype == np.int64
     for bad, key in [({"dist": "cauchy", "low": 0, "high": 1}, "k.dist"),
                      ({"low": 2.0, "high": 1.0}, "k.high"),
@@ -93,7 +93,7 @@ def test_one_draw_schema():
                      ({"dist": "log_uniform", "low": 0.0, "high": 1.0}, "k.low"),
                      ({"low": 0.0, "high": 1.0, "colour": 1}, "k.colour")]:  # fmt: skip
         with pytest.raises(ConfigError) as info:
-            jaxlos.parse_draw("plant.inertia_scale", bad, "<spec>", "k")
+            internal.parse_draw("plant.inertia_scale", bad, "<spec>", "k")
         assert info.value.key == key, info.value
 
 
@@ -104,23 +104,25 @@ def test_group_by_structure_merges_what_compiles_alike():
     no_sine = jaxlos.load_batch(table, {"plant.inertia_scale": [0.9, 1.0, 1.2]}, SHORT)
     other = jaxlos.load_batch(CASE2, {"plant.inertia_scale": [1.0]}, dict(SHORT, **{
         "sim.horizon": 0.04}))  # fmt: skip
-    groups = jaxlos.group_by_structure([("a", one_sine), ("b", no_sine), ("c", other)])
+    groups = internal.group_by_structure([("a", one_sine), ("b", no_sine), ("c", other)])
     assert [g.members for g in groups] == [("a", "b"), ("c",)]
     g = groups[0]
     assert g.slices == ((0, 2), (2, 5)) and g.size == 5
     np.testing.assert_array_equal(g.params.pitch.load.sine_amp[2:], 0.0)  # padded: adds nothing
     np.testing.assert_array_equal(g.params.plant.inertia_scale, [1.0, 1.1, 0.9, 1.0, 1.2])
     assert g.steps == g.params.sim.n_rate * g.params.sim.n_current > 0
-    apart = jaxlos.group_by_structure([("a", one_sine), ("b", no_sine)], extra={"a": 1, "b": 2}.get)
+    apart = internal.group_by_structure(
+        [("a", one_sine), ("b", no_sine)], extra={"a": 1, "b": 2}.get
+    )
     assert len(apart) == 2
 
 
 def test_one_chunk_planner():
-    assert jaxlos.chunk_size(100, 60) == 50  # two balanced chunks, not 60 + 40
-    assert jaxlos.chunk_size(1000, 128, 2) == 126 and jaxlos.chunk_size(10, 100) == 10
-    chunks = jaxlos.plan_chunks([10, 7], [100, 100], 400, cap=10**6, multiple=2)
+    assert internal.chunk_size(100, 60) == 50  # two balanced chunks, not 60 + 40
+    assert internal.chunk_size(1000, 128, 2) == 126 and internal.chunk_size(10, 100) == 10
+    chunks = internal.plan_chunks([10, 7], [100, 100], 400, cap=10**6, multiple=2)
     assert [(c.group, c.lo, c.hi, c.size) for c in chunks] == [
         (0, 0, 6, 6), (0, 6, 10, 6), (1, 0, 7, 8)]  # fmt: skip
     assert [c.index for c in chunks] == [0, 1, 2]
     with pytest.raises(ConfigError, match="one variant needs about 100 bytes"):
-        jaxlos.plan_chunks([10], [100], 50, cap=10, source="<s>")
+        internal.plan_chunks([10], [100], 50, cap=10, source="<s>")

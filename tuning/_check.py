@@ -10,7 +10,7 @@
 - the smoothing bias: smoothed against exact objective at the same point.
 """
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import jax.numpy as jnp
 import numpy as np
@@ -91,21 +91,17 @@ def chaos_ratio(ev64, theta, factor, grad) -> float:
 
 
 def float64_twin(problem, ev):
-    """An evaluator of the same training set in float64, with ``ev``'s scales and widths
-    (for the chaos test: a 1e-12 step is below float32's resolution); ``None`` where JAX
-    runs without float64 (the test is then not run)."""
+    """An evaluator of the same training set in float64 (built again from its draws),
+    with ``ev``'s scales and widths (for the chaos test: a 1e-12 step is below float32's
+    resolution); ``None`` where JAX runs without float64 (the test is then not run)."""
     import jax
-
-    from ._problem import prepare
 
     if not jax.config.jax_enable_x64:
         return None
     if ev.dtype == jnp.float64:
         return ev
-    twin = prepare(replace(problem.job, dtype="float64")).evaluator("train")
-    twin.scales = [jnp.asarray(s, jnp.float64) for s in ev.scales]
-    twin.widths = ev.widths
-    return twin
+    scales = [jnp.asarray(s, jnp.float64) for s in ev.scales]
+    return problem.evaluator("train", dtype=jnp.float64, scales=scales, widths=ev.widths)
 
 
 def check_gradient(ev, theta, factor, where="", ev64=None, pad_to=0) -> GradientCheck:

@@ -8,7 +8,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxlos import ConfigError, write_npz
+from jaxlos import ConfigError
+from jaxlos.internal import write_npz
 
 NAME = "checkpoint.npz"
 

@@ -20,7 +20,7 @@ import numpy as np
 from jaxlos import ConfigError
 
 from . import _checkpoint
-from ._train import Clock, Result, _bar, finish, initial_scores, screen
+from ._runner import Clock, Result, finish, initial_scores, progress_bar, screen
 
 
 class _Normal:
@@ -89,26 +89,27 @@ def _told_solutions(asked, population) -> list:
     return list(np.where(rounded[:, None], asked, projected))
 
 
-def checkpoint_shapes(job, problem) -> dict:
+def checkpoint_shapes(problem) -> dict:
     """The arrays of a CMA-ES run's checkpoint and their shapes (pycma's state: any)."""
     return dict(best_theta=(len(problem.tuned.names),), es=None)
 
 
-def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> Result:
+def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result:
+    job = problem.job
     ev = problem.evaluator("train")
     tuned = problem.tuned
     theta0 = tuned.init_theta()
-    saved = _checkpoint.load(out, job, "cmaes", checkpoint_shapes(job, problem)) if resume else None
+    saved = _checkpoint.load(out, job, "cmaes", checkpoint_shapes(problem)) if resume else None
     es = None if saved is None else _load_strategy(out, saved[1])  # refused before compiling
 
-    exact0 = initial_scores(ev, theta0)
+    exact0 = initial_scores(ev, theta0, pad_to=job.cmaes.population)  # the generations' kernel
     state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
                  variant_steps=0, compile_s=0.0, screen=None)  # fmt: skip
     best_theta = np.asarray(theta0)
     clock = Clock(ev)
     mean0 = theta0
     if saved is None and job.cmaes.start == "screen" and job.optimizer.screen > 1:
-        starts, scores, state["screen"] = screen(ev, job, tuned, 1)
+        starts, scores, state["screen"] = screen(ev, 1)
         state["screen"]["elapsed_s"] = clock.tick()
         mean0 = starts[0]
         if scores[0] < state["best"]:
@@ -123,7 +124,7 @@ def run_cmaes(job, problem, out, resume=False, progress=True, on_step=None) -> R
     compile_before = state["compile_s"]  # compile time of the runs before a resume
     clock = Clock(ev, state["elapsed"] + clock.tick())
     gens = job.cmaes.generations
-    bar = _bar(job, gens, state["step"], progress)
+    bar = progress_bar(job, gens, state["step"], progress)
     eps = job.cmaes.factor  # homotopy factor of the model it sees (0: exact)
 
     every = job.cmaes.gradient_every

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import SITE_METRICS, SITES, chunk_size, map_variants, simulate, split_chunks
+from jaxlos import SITE_METRICS, SITES, map_variants, simulate
+from jaxlos.internal import chunk_size, split_chunks
 
 from . import _frequency
 from ._objective import objective_and_cotangent, objective_batch
@@ -113,23 +114,24 @@ def _population(thetas, params, static: Static):
 class Evaluator:
     """Compiled kernels for one variant set, with the objective assembled per group.
 
-    Smoothing is data: before a call, every variant's widths are set to its scenario's
-    unit widths (`set_widths_from`: each site's steady RMS on the exact model at the
-    starting gains, or the job's ``[smoothing] widths``) times the homotopy factor (0 for
-    the exact model). The population kernel also returns the site RMS metrics
-    (``last_sites``), so one exact-model call gives the scales and the widths. ``compile_s``
-    accumulates compile time (reported apart); ``variant_steps`` counts current-loop
-    periods simulated (each jvp lane, each checkpoint recomputation counts).
+    Smoothing is data: in a call, every variant's widths are its scenario's unit widths
+    (``widths``: each site's steady RMS on the exact model, `widths_from`, or the job's
+    ``[smoothing] widths``) times the homotopy factor (0 for the exact model). The
+    objective's ``scales`` (`scales_from`) and the ``widths`` are what the run gives the
+    evaluator (`tuning._runner.initial_scores`); the population kernel returns the site
+    RMS metrics with the values (`population`), so one exact-model call gives both.
+    ``seeds`` (one array per group) replace the gyro-noise seeds for one call.
+    ``compile_s`` accumulates compile time (reported apart); ``variant_steps`` counts
+    current-loop periods simulated (each jvp lane, each checkpoint recomputation counts).
     """
 
-    def __init__(self, job, vset, tuned, axes, dtype):
+    def __init__(self, job, vset, tuned, axes, dtype, scales=None, widths=None):
         self.job, self.vset, self.tuned, self.axes = job, vset, tuned, tuple(axes)
         self.dtype = dtype
         self.metrics = tuple(t.metric for t in job.objective.terms)
         self.weights = jnp.asarray([t.weight for t in job.objective.terms], dtype)
-        self.scales = None  # per group: (B, A, T)
-        self.widths = None  # per group: site -> (B,) unit widths (factor 1)
-        self.last_sites = None  # per group: (P, B, A, S) site RMS of the last population
+        self.scales = scales  # per group: (B, A, T)
+        self.widths = widths  # per group: site -> (B,) unit widths (factor 1)
         self.budget = job.gradient.memory_budget_mb * 2**20
         self.compile_s = 0.0
         self.variant_steps = 0
@@ -161,19 +163,23 @@ class Evaluator:
             return [next(f.scale for f in self.job.frequency if f.name == group.members[0])]
         return [t.scale for t in self.job.objective.terms]
 
-    def smoothed(self, gi, factor):
-        """Group ``gi``'s batch at homotopy ``factor`` (0: the exact model)."""
+    def smoothed(self, gi, factor, seeds=None):
+        """Group ``gi``'s batch at homotopy ``factor`` (0: the exact model), with the
+        gyro-noise seeds ``seeds[gi]`` where given."""
         params = self.vset.groups[gi].params
+        if seeds is not None:
+            sim = params.sim
+            params = replace(params, sim=replace(sim, seed=jnp.asarray(seeds[gi], sim.seed.dtype)))
         if factor == 0:
             return exact(params)
         if self.widths is None:
-            raise RuntimeError("smoothing widths not set: call set_widths_from first")
+            raise RuntimeError("smoothing widths not given: widths_from(the exact sites)")
         return with_widths(params, {k: factor * w for k, w in self.widths[gi].items()})
 
-    def set_widths_from(self, sites: list):
-        """Unit widths per group from site RMS values ``(B, A, S)`` at the starting gains
-        on the exact model: per scenario, the RMS over its variants and the objective's
-        axes; or the job's explicit ``[smoothing] widths``."""
+    def widths_from(self, sites: list) -> list:
+        """Unit widths per group from site RMS values ``(B, A, S)`` on the exact model:
+        per scenario, the RMS over its variants and the objective's axes; or the job's
+        explicit ``[smoothing] widths``."""
         given = self.job.smoothing.widths
         out = []
         for group, v in zip(self.vset.groups, sites):
@@ -189,10 +195,10 @@ class Evaluator:
                         rows).any() else 0.0  # fmt: skip
                     w[k][start:stop] = rms
             out.append(w)
-        self.widths = out
+        return out
 
     def widths_by_scenario(self) -> dict:
-        """``scenario -> site -> unit width`` (what `set_widths_from` chose)."""
+        """``scenario -> site -> unit width`` (the widths this evaluator smooths with)."""
         out = {}
         for group, w in zip(self.vset.groups, self.widths or ()):
             for name, (start, _) in zip(group.scenarios, group.slices):
@@ -203,7 +209,7 @@ class Evaluator:
 
     def _kernel(self, kind, gi, make_args, n_rows, extra=()):
         """``(compiled, chunk)`` for group ``gi``: the largest balanced chunk
-        (`jaxlos.chunk_size`) whose compiled footprint fits the budget."""
+        (`jaxlos.internal.chunk_size`) whose compiled footprint fits the budget."""
         key = (kind, gi, extra)
         if key in self._cache:
             return self._cache[key]
@@ -233,14 +239,15 @@ class Evaluator:
 
     # -- public ---------------------------------------------------------------------------
 
-    def population_values(self, thetas, factor=0.0) -> list:
-        """Raw values ``(P, B, A, T)`` per group for gain vectors ``thetas`` ``(P, d)``
-        (the site RMS values of the same runs go to ``last_sites``)."""
+    def population(self, thetas, factor=0.0, seeds=None):
+        """``(values, sites)`` per group for gain vectors ``thetas`` ``(P, d)``: the raw
+        objective values ``(P, B, A, T)`` and the site RMS values ``(P, B, A, S)`` of the
+        same runs."""
         thetas = jnp.asarray(thetas, self.dtype)
         out, sites = [], []
         for gi, group in enumerate(self.vset.groups):
             T = 1 if group.probe is not None else len(self.metrics)
-            params = self.smoothed(gi, factor)
+            params = self.smoothed(gi, factor, seeds)
             args = lambda c, p=params: (thetas, self._rows(p, np.arange(c)))  # noqa: E731
             compiled, chunk = self._kernel("population", gi, args, group.size, thetas.shape)
             parts = []
@@ -250,11 +257,15 @@ class Evaluator:
             out.append(values[..., :T])
             sites.append(values[..., T:])
             self.variant_steps += thetas.shape[0] * group.size * group.steps_per_variant
-        self.last_sites = sites
-        return out
+        return out, sites
 
-    def set_scales_from(self, values: list):
-        """Scales per group from raw values ``(B, A, T)`` at the initial gains."""
+    def population_values(self, thetas, factor=0.0, seeds=None) -> list:
+        """Raw values ``(P, B, A, T)`` per group for gain vectors ``thetas`` ``(P, d)``."""
+        return self.population(thetas, factor, seeds)[0]
+
+    def scales_from(self, values: list) -> list:
+        """Scales per group from raw values ``(B, A, T)`` at the initial gains: per
+        scenario, each term's mean over its variants, or the job's scale."""
         scales = []
         for gi, (group, v) in enumerate(zip(self.vset.groups, values)):
             v = np.asarray(v)
@@ -267,7 +278,7 @@ class Evaluator:
                 if scale is not None:
                     s[..., t] = scale
             scales.append(jnp.asarray(s, self.dtype))
-        self.scales = scales
+        return scales
 
     def objective_of(self, values: list) -> np.ndarray:
         """Objective per candidate from `population_values`' output: ``(P,)``."""
@@ -278,7 +289,7 @@ class Evaluator:
             )
         return np.asarray(total)
 
-    def value_and_grad(self, theta, factor):
+    def value_and_grad(self, theta, factor, seeds=None):
         """Smoothed objective and its gradient in theta at homotopy ``factor``.
 
         Forward mode with ``gradient.robust``: each variant's share of the gradient is
@@ -288,18 +299,18 @@ class Evaluator:
         """
         theta = jnp.asarray(theta, self.dtype)
         if self.job.gradient.mode == "forward":
-            losses, grads = self.values_and_grads(theta[None], factor)
+            losses, grads = self.values_and_grads(theta[None], factor, seeds)
             return float(losses[0]), grads[0]
         loss, grad = 0.0, jnp.zeros_like(theta)
         self.dropped = 0
         for gi in range(len(self.vset.groups)):
-            params = self.smoothed(gi, factor)
-            values = self.population_values(theta[None], factor)[gi][0]
+            params = self.smoothed(gi, factor, seeds)
+            values = self.population_values(theta[None], factor, seeds)[gi][0]
             obj, cot = self._objective_and_cotangent(gi, values)
             loss, grad = loss + obj, grad + self._reverse(gi, theta, params, cot)
         return float(loss), np.asarray(grad)
 
-    def values_and_grads(self, thetas, factor):
+    def values_and_grads(self, thetas, factor, seeds=None):
         """`value_and_grad` of several gain vectors ``thetas`` ``(K, d)`` (forward mode),
         their lanes in one batch: ``(losses (K,), grads (K, d))``; ``self.dropped``
         counts the variants left out over all of them."""
@@ -312,7 +323,7 @@ class Evaluator:
         self.variances = np.zeros(K)
         for gi, group in enumerate(self.vset.groups):
             B = group.size
-            params = self.smoothed(gi, factor)
+            params = self.smoothed(gi, factor, seeds)
             tiled = jax.tree_util.tree_map(
                 lambda x: jnp.tile(x, (K,) + (1,) * (x.ndim - 1)), params
             )

@@ -13,9 +13,10 @@ from pathlib import Path
 import jax
 
 import jaxlos
-from jaxlos import METRICS, SITES, STRUCTURAL_KEYS, ConfigError, parse_draw, read_toml, split_key
-from jaxlos import ConfigReader as _Reader
+from jaxlos import METRICS, SITES, ConfigError, read_toml
 from jaxlos.controllers import CONTROLLERS, stw
+from jaxlos.internal import STRUCTURAL_KEYS, parse_draw, split_key
+from jaxlos.internal import ConfigReader as _Reader
 
 # The shipped configs: the default job, and where scenario paths are looked up last.
 CONFIGS = jaxlos.shipped_configs()
@@ -145,8 +146,8 @@ class Scenario:
     config: Path
     weight: float
     overrides: dict
-    train: dict  # key -> jaxlos.Draw
-    heldout: dict  # key -> jaxlos.Draw
+    train: dict  # key -> jaxlos.internal.Draw
+    heldout: dict  # key -> jaxlos.internal.Draw
     window: int  # rate-loop samples a tangent is followed here (gradient.window by default)
 
 
@@ -159,7 +160,7 @@ class Stress:
     name: str
     config: Path
     overrides: dict
-    draws: dict  # key -> jaxlos.Draw
+    draws: dict  # key -> jaxlos.internal.Draw
     set: SetSpec
     gains_on: tuple
     weight: float = 1.0  # (the report sums stress scenarios unweighted)
@@ -182,7 +183,7 @@ class Frequency:
     weight: float
     scale: float | None  # None: the term's mean at the initial gains (exact model)
     overrides: dict
-    draws: dict  # key -> jaxlos.Draw (training; held-out: widened)
+    draws: dict  # key -> jaxlos.internal.Draw (training; held-out: widened)
     variants: int
     window: int  # rate-loop samples a tangent is followed (0, the default: the whole run)
     plan: object  # jaxlos.freqresp.Plan
@@ -522,7 +523,7 @@ def _set(root: _Reader, name, seed, variants, horizon) -> SetSpec:
 
 
 def _draws(r: _Reader) -> dict:
-    """``key -> jaxlos.Draw``: ``"plant.inertia_scale" = [0.85, 1.15]`` (uniform) or a
+    """``key -> jaxlos.internal.Draw``: ``"plant.inertia_scale" = [0.85, 1.15]`` (uniform) or a
     table ``{ dist = "log_uniform", low, high }`` (the schema of sweep specs' draws)."""
     out = {}
     for key, spec in r.table.items():

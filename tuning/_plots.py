@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxlos import atomic_write  # noqa: E402
+from jaxlos.internal import atomic_write  # noqa: E402
 
 DEG = 180.0 / np.pi
 STYLE = {"initial": dict(color="tab:gray", label="initial gains"),

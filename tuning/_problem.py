@@ -24,11 +24,23 @@ class Problem:
     dtype: object
     stress: dict = field(default_factory=dict)  # controller -> VariantSet (never trained on)
     stress_axes: tuple = ()  # per stress group: the axes its objective sums over
+    train_draws: dict = field(default_factory=dict)  # scenario -> key -> values (training)
 
-    def evaluator(self, which: str = "train", controller: str | None = None) -> Evaluator:
-        vset = self.train if which == "train" else self.heldout[controller or self.job.controller]
-        dtype = self.dtype if which == "train" else getattr(jnp, self.job.heldout_dtype)
-        return Evaluator(self.job, vset, self.tuned, self.axes, dtype)
+    def evaluator(self, which: str = "train", controller: str | None = None, dtype=None,
+                  scales=None, widths=None) -> Evaluator:  # fmt: skip
+        """The `Evaluator` of the training set, or of the held-out set of ``controller``
+        (default: the tuned one). ``dtype`` other than the set's: the training set built
+        again from its draws in that precision (the float64 twin of the gradient check);
+        ``scales`` and ``widths``: the objective's scales and the smoothing widths."""
+        if which == "train":
+            vset = self.train
+            if dtype is not None and dtype != self.dtype:
+                vset = _scenarios.build(self.job, "train", self.train_draws, dtype=dtype)
+            dtype = dtype or self.dtype
+        else:
+            vset = self.heldout[controller or self.job.controller]
+            dtype = getattr(jnp, self.job.heldout_dtype)
+        return Evaluator(self.job, vset, self.tuned, self.axes, dtype, scales, widths)
 
 
 def prepare(job) -> Problem:
@@ -77,7 +89,7 @@ def prepare(job) -> Problem:
         axes = group_axes
     return Problem(
         job, TunedGains(job.axis, job.gains), axes, train, heldout, getattr(jnp, job.dtype),
-        stress, stress_axes,
+        stress, stress_axes, train_draws,
     )  # fmt: skip
 
 

@@ -10,6 +10,8 @@ import copy
 import csv
 import io
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -17,9 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from jaxlos import METRICS, SITE_METRICS, SITES, atomic_write, read_toml, simulate_batch, write_json
+from jaxlos import METRICS, SITE_METRICS, SITES, read_toml, simulate_batch
 from jaxlos.controllers import CONTROLLERS
 from jaxlos.freqresp import AMP_UNIT
+from jaxlos.internal import atomic_write, write_json
 
 from . import _frequency, _plots, _scenarios
 from ._aggregate import aggregate, cvar
@@ -43,20 +46,77 @@ def exact_params(params, tuned=None, theta=None):
 def simulate_set(vset, tuned=None, theta=None, traces=False):
     """``(metrics, traces)`` per group of a held-out set on the exact model (traces of
     about 2000 samples per variant when asked for, else None)."""
-    out = []
+    return run_planned([_plan_set(vset, tuned, theta, traces)])[0]
+
+
+def _plan_set(vset, tuned, theta, traces) -> list:
+    """Per group of ``vset``: what `run_planned` runs, ``(params, trace_every)`` or, for a
+    frequency term, ``(params, (probe, axis))``, the gains applied and every width 0."""
+    plan = []
     for group in vset.groups:
         gains = tuned.mirrored(group.gains_on) if tuned is not None and group.gains_on else tuned
+        params = exact_params(group.params, gains, theta)
         if group.probe is not None:  # a frequency term: its gain, from freqresp's scan
-            axis = group.params.axes[group.probe.k]
-            params = exact_params(group.params, gains, theta)
-            out.append((_frequency.heldout_metrics(params, group.probe, axis), None))
+            plan.append((params, (group.probe, group.params.axes[group.probe.k])))
             continue
         every = _trace_every(group.params.sim.n_rate) if traces else None
-        res = simulate_batch(exact_params(group.params, gains, theta), trace_every=every)
-        metrics = jax.tree_util.tree_map(np.asarray, res.metrics)
-        traces = None if every is None else jax.tree_util.tree_map(np.asarray, res.traces)
-        out.append((metrics, traces))
+        plan.append((params, every))
+    return plan
+
+
+def run_planned(plans: list) -> list:
+    """Run plans of `_plan_set` through `jaxlos.simulate_batch`; ``[(metrics, traces) per
+    group] per plan``. Each distinct structure compiles once (gains and every other
+    value are arguments, so initial, tuned and re-scored gains share a kernel), and the
+    distinct ones compile side by side: XLA compiles on one core, lowering holds
+    Python, so while one is lowered the others compile."""
+    compiled = _compile_all([run for plan in plans for run in plan if not _is_probe(run)])
+    out = []
+    for plan in plans:
+        per_group = []
+        for params, how in plan:
+            if _is_probe((params, how)):
+                probe, axis = how
+                per_group.append((_frequency.heldout_metrics(params, probe, axis), None))
+                continue
+            res = compiled[_signature(params, how)](params)
+            metrics = jax.tree_util.tree_map(np.asarray, res.metrics)
+            traces = None if how is None else jax.tree_util.tree_map(np.asarray, res.traces)
+            per_group.append((metrics, traces))
+        out.append(per_group)
     return out
+
+
+def _is_probe(run) -> bool:
+    return isinstance(run[1], tuple)
+
+
+_EXECUTABLES = {}  # (argument structure, trace_every) -> simulate_batch compiled for it
+
+
+def _signature(params, every):
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), every
+
+
+def _compile_all(runs) -> dict:
+    """`_signature` -> executable for every run, each distinct one lowered in turn and
+    compiled in a pool of threads (one per core this process may use)."""
+    todo = {}
+    for params, every in runs:
+        key = _signature(params, every)
+        if key not in _EXECUTABLES and key not in todo:
+            todo[key] = (params, every)
+    if todo:
+        workers = max(1, min(len(todo), len(os.sched_getaffinity(0))))
+        with ThreadPoolExecutor(workers) as pool:
+            futures = {
+                key: pool.submit(simulate_batch.lower(params, trace_every=every).compile)
+                for key, (params, every) in todo.items()
+            }  # fmt: skip
+            for key, future in futures.items():
+                _EXECUTABLES[key] = future.result()
+    return {key: _EXECUTABLES[key] for key in map(lambda r: _signature(*r), runs)}
 
 
 def _trace_every(n_rate: int, points: int = 2000) -> int:
@@ -66,37 +126,43 @@ def _trace_every(n_rate: int, points: int = 2000) -> int:
     return every
 
 
-def evaluate(job, problem, theta) -> dict:
+def evaluate(problem, theta) -> dict:
     """Every run of the report on the exact model: ``label -> [(metrics, traces) per
     group]`` on the held-out set, and under `STRESS` the same (no traces) on the stress
-    scenarios (empty when the job has none)."""
-    runs = _runs(job, problem, problem.heldout, theta, traces=True)
-    runs[STRESS] = (
-        _runs(job, problem, problem.stress, theta, traces=False) if problem.stress else {}
-    )
+    scenarios (empty when the job has none). All of them are planned first, so that
+    every distinct structure compiles once (`run_planned`)."""
+    job = problem.job
+    labels = [INITIAL, TUNED, *job.compare]
+    plans = _plans(problem, problem.heldout, theta, traces=True)
+    if problem.stress:
+        plans += _plans(problem, problem.stress, theta, traces=False)
+    done = run_planned(plans)
+    runs = dict(zip(labels, done[: len(labels)]))
+    runs[STRESS] = dict(zip(labels, done[len(labels) :]))
     return runs
 
 
-def _runs(job, problem, sets, theta, traces) -> dict:
-    tuned = problem.tuned
-    runs = {
-        INITIAL: simulate_set(sets[job.controller], tuned, tuned.init_theta(), traces),
-        TUNED: simulate_set(sets[job.controller], tuned, theta, traces),
-    }
-    for c in job.compare:
-        runs[c] = simulate_set(sets[c])
-    return runs
+def _plans(problem, sets, theta, traces) -> list:
+    """One plan per label (initial, tuned, each compared controller) on ``sets``."""
+    job, tuned = problem.job, problem.tuned
+    return [
+        _plan_set(sets[job.controller], tuned, tuned.init_theta(), traces),
+        _plan_set(sets[job.controller], tuned, theta, traces),
+        *(_plan_set(sets[c], None, None, False) for c in job.compare),
+    ]
 
 
-def summarize(job, problem, runs) -> dict:
+def summarize(problem, runs) -> dict:
     """Per held-out scenario and label: each metric's mean, CVaR and worst; the objective."""
+    job = problem.job
     vset = problem.heldout[job.controller]
     held = {k: v for k, v in runs.items() if k != STRESS}
     return summarize_set(job, vset, [problem.axes] * len(vset.groups), held)
 
 
-def summarize_stress(job, problem, runs) -> dict | None:
+def summarize_stress(problem, runs) -> dict | None:
     """`summarize` of the stress scenarios (``None`` without any)."""
+    job = problem.job
     if not problem.stress or not runs.get(STRESS):
         return None
     vset = problem.stress[job.controller]
@@ -223,8 +289,9 @@ def _cell(v):
     return v
 
 
-def tuned_configs(job, problem, theta, out: Path) -> list:
+def tuned_configs(problem, theta, out: Path) -> list:
     """One scenario config per scenario with the tuned gains: ``jaxlos simulate`` runs it."""
+    job = problem.job
     values = problem.tuned.as_dict(problem.tuned.from_theta(np.asarray(theta)))
     paths = []
     for scn in job.scenarios:
@@ -254,10 +321,22 @@ def tuned_configs(job, problem, theta, out: Path) -> list:
     return paths
 
 
-def write_report(job, problem, result, runs, out: Path, extra: dict | None = None) -> dict:
-    """report.json, report.md, rate-response and convergence plots; returns the summary."""
-    summary = summarize(job, problem, runs)
-    stress = summarize_stress(job, problem, runs)
+def write_report(problem, result, runs, out: Path, extra: dict | None = None) -> dict:
+    """The report (`build_report`, with ``extra`` keys), its plots (`write_plots`), then
+    report.json and report.md, each written once; returns the report."""
+    report = {**build_report(problem, result, runs), **(extra or {})}
+    write_plots(problem, result, runs, out)
+    write_json(out / "report.json", report)
+    atomic_write(out / "report.md", _markdown(problem.job, report))
+    return report
+
+
+def build_report(problem, result, runs) -> dict:
+    """What report.json holds: the gains, the held-out (and stress) summaries and their
+    verdicts, the run's cost. Numbers only: no file is written."""
+    job = problem.job
+    summary = summarize(problem, runs)
+    stress = summarize_stress(problem, runs)
     verdict = verdicts(job, summary)
     tuned = problem.tuned
     gains = {
@@ -294,7 +373,7 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
         "heldout": {"model": "exact (eps = 0), jaxlos.simulate_batch", "dtype": job.heldout_dtype,
                     "variants_per_scenario": job.heldout.variants,
                     "horizon_s": job.heldout.horizon, **summary},
-        "verdicts": verdict, "cost": cost, **(extra or {}),
+        "verdicts": verdict, "cost": cost, "config_decisions": config_decisions(job),
     }  # fmt: skip
     if stress is not None:
         report["stress"] = {
@@ -305,8 +384,30 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
                                    "gains_on": list(st.gains_on)} for st in job.stress},
             **stress,
         }  # fmt: skip
-    write_json(out / "report.json", report)
-    atomic_write(out / "report.md", _markdown(job, report))
+    return report
+
+
+def config_decisions(job) -> list:
+    """The documented decisions the scenarios' configs take (docs/model.md), said once
+    in the report rather than warned of on every load: a plant whose inertia no real
+    rigid body has, accepted as given (``plant.accept_non_rigid_inertia``)."""
+    out = []
+    for which in ("heldout", "stress"):
+        for scn in _scenarios.members(job, which):
+            table = _scenarios.scenario_table(job, scn, which, job.controller)
+            if table.get("plant", {}).get("accept_non_rigid_inertia") is True:
+                out.append(
+                    f"{scn.name} ({scn.config.name}): its inertia breaks the triangle "
+                    "inequality (no real rigid body has it); accepted as given, as the "
+                    "paper states it (plant.accept_non_rigid_inertia; docs/model.md)"
+                )  # fmt: skip
+    return out
+
+
+def write_plots(problem, result, runs, out: Path):
+    """The convergence plot and one rate-response plot per held-out scenario (variant 0,
+    initial and tuned gains, exact model)."""
+    job = problem.job
     _plots.convergence(result, out / "convergence.png")
     vset = problem.heldout[job.controller]
     for gi, group in enumerate(vset.groups):
@@ -319,7 +420,6 @@ def write_report(job, problem, result, runs, out: Path, extra: dict | None = Non
                 traces, a, k, job.axis, f"{name}: held-out variant 0, exact model",
                 out / f"rate_response_{name}.png", job.heldout.steady_start,
             )  # fmt: skip
-    return report
 
 
 def _markdown(job, report) -> str:
@@ -339,6 +439,9 @@ def _markdown(job, report) -> str:
         f"**{'yes' if v['keeps_lead'] else 'no'}** ("
         + ", ".join(f"{k} {obj[k]:.4g}" for k in job.compare) + ").",
         "",
+        *(["## Decisions in the configs", "",
+           *(f"- {d}" for d in report.get("config_decisions", ())), ""]
+          if report.get("config_decisions") else []),
         "## Gains", "",
         "| gain | initial | tuned | bounds |", "|---|---|---|---|",
     ]  # fmt: skip

@@ -1,21 +1,22 @@
 """Scenario-variant sets (training, held-out) built through jaxlos' variants layer.
 
-Each scenario's values are drawn with numpy from the job's ranges (`jaxlos.Draw`) and
+Each scenario's values are drawn with numpy from the job's ranges (`jaxlos.internal.Draw`) and
 loaded as one batch by `jaxlos.load_batch`. Scenarios whose compiled structure agrees
-(mode, sample rates, delay, controller, ...) are merged by `jaxlos.group_by_structure`
+(mode, sample rates, delay, controller, ...) are merged by `jaxlos.internal.group_by_structure`
 (signals padded with zero-amplitude terms to a common length), so Case 1 and Case 2
 share one compile; each group remembers which rows belong to which scenario.
 """
 
 import copy
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxlos import ConfigError, Group, cast, group_by_structure, load_batch, merge, read_toml
-from jaxlos import set_key as set_path
+from jaxlos import ConfigError, cast, load_batch, merge, read_toml
+from jaxlos.internal import Group, group_by_structure
+from jaxlos.internal import set_key as set_path
 
 from . import _frequency
 from ._job import Stress
@@ -23,7 +24,7 @@ from ._job import Stress
 
 @dataclass(frozen=True)
 class ScenarioGroup(Group):
-    """A `jaxlos.Group` whose members are scenarios, with what the objective weighs them
+    """A `jaxlos.internal.Group` whose members are scenarios, with what the objective weighs them
     by (a group's scenarios share the window: it is compiled in)."""
 
     weights: tuple = ()  # scenario weights of the objective
@@ -187,9 +188,3 @@ def _frequency_group(job, i, which, draws, controller, dtype) -> ScenarioGroup:
 def _source(job, scn) -> str:
     kind = "stress scenario" if isinstance(scn, Stress) else "scenario"
     return f"{job.source} ({kind} '{scn.name}': {scn.config.name})"
-
-
-def with_seeds(group: ScenarioGroup, seeds) -> ScenarioGroup:
-    """The group with new gyro-noise seeds (one per variant); nothing recompiles."""
-    sim = replace(group.params.sim, seed=jnp.asarray(seeds, group.params.sim.seed.dtype))
-    return replace(group, params=replace(group.params, sim=sim))

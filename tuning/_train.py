@@ -8,40 +8,15 @@ iterate (``select = "best_exact"``). A step whose loss or gradient is not finite
 skipped (no update) and reported, never returned.
 """
 
-import time
 import warnings
-from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _checkpoint, _scenarios
-from ._problem import refuse_diverged_start
-
-
-@dataclass
-class Result:
-    """What a tuning run returns (both methods)."""
-
-    method: str
-    theta: np.ndarray  # the selected gains, in theta space
-    initial_theta: np.ndarray
-    history: list  # one dict per step / generation
-    skipped: list = field(default_factory=list)  # steps with a non-finite loss or gradient
-    exact_initial: float = float("nan")  # training objective, exact model
-    exact_final: float = float("nan")
-    selected_step: int = 0
-    elapsed_s: float = 0.0  # wall-clock of the optimisation, compile time excluded
-    compile_s: float = 0.0
-    variant_steps: int = 0
-    memory: dict = field(default_factory=dict)
-    screen: dict | None = None  # the exact-model screen that chose the starting point
-    restarts: list = field(default_factory=list)  # steps sent back to the best point
-    widths: dict = field(default_factory=dict)  # scenario -> site -> width at factor 1
-    checks: list = field(default_factory=list)  # gradient checks (`tuning._check`), as dicts
-    estimator: str = "first"  # what the gradient run stepped along: first | zeroth | alpha
+from . import _checkpoint
+from ._runner import Clock, Result, finish, initial_scores, progress_bar, screen
 
 
 def make_optimizer(job) -> optax.GradientTransformation:
@@ -56,69 +31,7 @@ def make_optimizer(job) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.clip_norm), base), lr
 
 
-def finish(method, ev, clock, state, best_theta, theta0, exact0, compile_before, **extra):
-    """The `Result` of a run (both methods) from its loop state."""
-    return Result(
-        method=method, theta=np.asarray(best_theta), initial_theta=theta0,
-        history=state["history"], skipped=state["skipped"], exact_initial=exact0,
-        exact_final=float(state["best"]), selected_step=int(state["best_step"]),
-        elapsed_s=clock.tick(), compile_s=compile_before + ev.compile_s,
-        variant_steps=ev.variant_steps, widths=ev.widths_by_scenario(),
-        memory={f"{k[0]}[{k[1]}]": v for k, v in ev.memory.items()}, **extra,
-    )  # fmt: skip
-
-
-class Clock:
-    """Wall-clock of a run with the evaluator's compile time taken out."""
-
-    def __init__(self, ev, elapsed=0.0):
-        self.ev, self.elapsed = ev, elapsed
-        self._t, self._c = time.perf_counter(), ev.compile_s
-
-    def tick(self) -> float:
-        now, c = time.perf_counter(), self.ev.compile_s
-        self.elapsed += (now - self._t) - (c - self._c)
-        self._t, self._c = now, c
-        return self.elapsed
-
-
-def initial_scores(ev, theta0):
-    """Exact-model values at the initial gains: they fix the objective's scales and the
-    smoothing widths (each site's steady RMS, per scenario)."""
-    values = ev.population_values(theta0[None], 0.0)
-    ev.set_scales_from([v[0] for v in values])
-    ev.set_widths_from([v[0] for v in ev.last_sites])
-    objective = float(ev.objective_of(values)[0])
-    if not np.isfinite(objective):
-        refuse_diverged_start(ev, values, objective)  # before the loop, with the cause
-    return objective
-
-
-def exact_objective(ev, theta) -> float:
-    return float(ev.objective_of(ev.population_values(np.asarray(theta)[None], 0.0))[0])
-
-
-def screen(ev, job, tuned, keep: int = 1):
-    """Score ``optimizer.screen`` gain vectors on the exact model in one batched call (the
-    initial gains and log-uniform draws within the bounds); ``(the best ``keep`` thetas,
-    their objectives, summary)``. The landscape is not convex (at Table I's gains Cases
-    1-2 improve with a larger k1, while the better basin lies at a far smaller one):
-    gradient descent refines the best screened points."""
-    n = job.optimizer.screen
-    lower, upper = tuned.bounds()
-    rng = np.random.default_rng([job.train.seed, 0x5C2EE1])
-    thetas = np.vstack([tuned.init_theta(), rng.uniform(lower, upper, (n - 1, tuned.size))])
-    scores = ev.objective_of(ev.population_values(thetas, 0.0))
-    scores = np.where(np.isfinite(scores), scores, np.inf)
-    order = np.argsort(scores, kind="stable")[:keep]
-    i = int(order[0])
-    summary = dict(candidates=n, best=float(scores[i]), initial=float(scores[0]),
-                   best_gains=tuned.as_dict(tuned.from_theta(thetas[i])),
-                   starts=[float(scores[j]) for j in order])  # fmt: skip
-    return thetas[order], scores[order], summary
-
-
-def zeroth_order(ev, job, thetas, key, pairs: int, sigma: float):
+def zeroth_order(ev, job, thetas, key, pairs: int, sigma: float, seeds=None):
     """Gaussian-smoothing estimates of the exact objective's gradient at each of
     ``thetas`` ``(K, d)``: ``mean_i (L(t + s u_i) - L(t - s u_i)) / (2 s) u_i`` over
     ``pairs`` antithetic directions, all in one exact-model call (padded to the screen's
@@ -131,7 +44,7 @@ def zeroth_order(ev, job, thetas, key, pairs: int, sigma: float):
     n = len(cand)
     size = max(n, job.optimizer.screen)
     padded = np.vstack([cand, np.repeat(thetas[:1], size - n, axis=0)])
-    obj = ev.objective_of(ev.population_values(padded, 0.0))[:n]
+    obj = ev.objective_of(ev.population_values(padded, 0.0, **_given(seeds)))[:n]
     plus = obj[: K * 2 * pairs].reshape(K, 2 * pairs)[:, :pairs]
     minus = obj[: K * 2 * pairs].reshape(K, 2 * pairs)[:, pairs:]
     diff = np.where(np.isfinite(plus - minus), plus - minus, 0.0)
@@ -140,7 +53,7 @@ def zeroth_order(ev, job, thetas, key, pairs: int, sigma: float):
     return obj[K * 2 * pairs :], samples.mean(axis=1), variances
 
 
-def alpha_order(ev, job, thetas, factor, key, pairs: int, sigma: float):
+def alpha_order(ev, job, thetas, factor, key, pairs: int, sigma: float, seeds=None):
     """The alpha-order estimate of Suh et al. (2022, "Do differentiable simulators give
     better policy gradients?"): ``alpha g1 + (1 - alpha) g0`` per chain, with ``g1`` the
     smoothed model's gradient and ``g0`` the zeroth-order estimate of the exact objective
@@ -151,9 +64,9 @@ def alpha_order(ev, job, thetas, factor, key, pairs: int, sigma: float):
     (``gradient.alpha_gamma``). Suh et al. add ``g0``'s confidence radius to the bias
     instead; with a few pairs that radius exceeds ``|g1|`` and leaves zeroth order alone.
     ``(losses (K,), grads (K, d), alphas (K,))``."""
-    losses, g1 = ev.values_and_grads(thetas, factor)
+    losses, g1 = ev.values_and_grads(thetas, factor, **_given(seeds))
     var1 = ev.variances
-    _, g0, var0 = zeroth_order(ev, job, np.asarray(thetas, float), key, pairs, sigma)
+    _, g0, var0 = zeroth_order(ev, job, np.asarray(thetas, float), key, pairs, sigma, seeds)
     alphas = np.zeros(len(g1))
     for k in range(len(g1)):
         if not (np.all(np.isfinite(g1[k])) and np.isfinite(var1[k])):
@@ -167,8 +80,9 @@ def alpha_order(ev, job, thetas, factor, key, pairs: int, sigma: float):
     return losses, alphas[:, None] * g1 + (1 - alphas[:, None]) * g0, alphas
 
 
-def checkpoint_shapes(job, problem) -> dict:
+def checkpoint_shapes(problem) -> dict:
     """The arrays of a gradient run's checkpoint and their shapes (traced, not compiled)."""
+    job = problem.job
     K, d = job.optimizer.starts, len(problem.tuned.names)
     opt, _ = make_optimizer(job)
     thetas = jax.ShapeDtypeStruct((K, d), problem.dtype)
@@ -179,7 +93,7 @@ def checkpoint_shapes(job, problem) -> dict:
     )  # fmt: skip
 
 
-def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
+def run_grad(problem, out, resume=False, progress=True, on_step=None,
              check_chaos=False) -> Result:  # fmt: skip
     """Gradient tuning of ``problem`` with ``optimizer.starts`` Adam chains side by side;
     checkpoints in ``out``; ``on_step(step)`` is called after each step (tests use it to
@@ -187,15 +101,16 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
     of the exact model (`tuning._check`); where it is uninformative the run warns and
     steps along zeroth-order estimates of the exact objective instead. ``check_chaos``
     adds the float64 chaos test to the checks (one more compile)."""
+    job = problem.job
     ev = problem.evaluator("train")
     tuned = problem.tuned
     dtype = problem.dtype
     opt, lr_schedule = make_optimizer(job)
     K = job.optimizer.starts
     theta0 = tuned.init_theta()
-    saved = _checkpoint.load(out, job, "grad", checkpoint_shapes(job, problem)) if resume else None
+    saved = _checkpoint.load(out, job, "grad", checkpoint_shapes(problem)) if resume else None
 
-    exact0 = initial_scores(ev, theta0)
+    exact0 = initial_scores(ev, theta0, pad_to=job.optimizer.screen)  # the screen's kernel
     thetas = jnp.asarray(np.repeat(theta0[None], K, axis=0), dtype)
     opt_state = jax.vmap(opt.init)(thetas)
     key = jax.random.key(job.train.seed)
@@ -217,7 +132,7 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
     clock = Clock(ev, state["elapsed"])
     if saved is None:
         if job.optimizer.screen > 1:
-            starts, scores, state["screen"] = screen(ev, job, tuned, K)
+            starts, scores, state["screen"] = screen(ev, K)
             state["screen"]["elapsed_s"] = clock.tick()
             if len(starts) < K:  # fewer candidates than chains: repeat the best
                 starts = np.vstack([starts, np.repeat(starts[:1], K - len(starts), axis=0)])
@@ -227,10 +142,10 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
             chain_best_theta, state["chain_best"] = np.asarray(starts), scores.tolist()
             if scores[0] < state["best"]:
                 state["best"], best_theta = float(scores[0]), np.asarray(starts[0])
-        state["estimator"] = _choose_estimator(job, problem, ev, np.asarray(thetas[0]), state,
+        state["estimator"] = _choose_estimator(problem, ev, np.asarray(thetas[0]), state,
                                                check_chaos)  # fmt: skip
     steps = job.optimizer.steps
-    bar = _bar(job, steps, state["step"], progress)
+    bar = progress_bar(job, steps, state["step"], progress)
 
     def checkpoint():
         _checkpoint.save(
@@ -252,20 +167,16 @@ def run_grad(job, problem, out, resume=False, progress=True, on_step=None,
             seeds = _new_seeds(sub, problem.train)
         alphas = None
         if state["estimator"] == "zeroth":
-            losses, grads, _ = _with_seeds(ev, problem.train, seeds, zeroth_order, ev, job,
-                                           np.asarray(thetas, float), zkey, ZEROTH_PAIRS,
-                                           ZEROTH_SIGMA)  # fmt: skip
+            losses, grads, _ = zeroth_order(ev, job, np.asarray(thetas, float), zkey,
+                                            ZEROTH_PAIRS, ZEROTH_SIGMA, seeds)  # fmt: skip
         elif state["estimator"] == "alpha":
-            losses, grads, alphas = _with_seeds(ev, problem.train, seeds, alpha_order, ev, job,
-                                                thetas, factor, zkey, ZEROTH_PAIRS,
-                                                ZEROTH_SIGMA)  # fmt: skip
+            losses, grads, alphas = alpha_order(ev, job, thetas, factor, zkey, ZEROTH_PAIRS,
+                                                ZEROTH_SIGMA, seeds)  # fmt: skip
         elif K == 1:
-            loss, grad = _with_seeds(ev, problem.train, seeds, ev.value_and_grad, thetas[0],
-                                     factor)  # fmt: skip
+            loss, grad = ev.value_and_grad(thetas[0], factor, **_given(seeds))
             losses, grads = np.asarray([loss]), np.asarray(grad)[None]
         else:
-            losses, grads = _with_seeds(ev, problem.train, seeds, ev.values_and_grads, thetas,
-                                        factor)  # fmt: skip
+            losses, grads = ev.values_and_grads(thetas, factor, **_given(seeds))
         finite = np.isfinite(losses) & np.all(np.isfinite(grads), axis=1)
         safe = jnp.asarray(np.where(finite[:, None], grads, 0.0), dtype)
         updates, new_state = update(safe, opt_state, thetas)
@@ -339,12 +250,13 @@ def _record_check(problem, ev, theta, factor, where, state, check_chaos, pad):
     return c
 
 
-def _choose_estimator(job, problem, ev, theta, state, check_chaos) -> str:
+def _choose_estimator(problem, ev, theta, state, check_chaos) -> str:
     """Check the gradient at the start (the initial gains and the screened point) and
     pick what the run steps along: the tuner's gradient where it is informative, else
     zeroth-order estimates of the exact objective (with a warning)."""
     from . import _check
 
+    job = problem.job
     factor = job.smoothing.factor(0, max(job.optimizer.steps, 1))
     pad = job.optimizer.screen
     # The initial gains' check only informs (--check-gradient); the start's decides.
@@ -379,23 +291,9 @@ def _where_chains(mask, new, old):
     )
 
 
-def _with_seeds(ev, vset, seeds, fn, *args):
-    """``fn(*args)`` with the training set's gyro-noise seeds replaced by ``seeds``."""
-    if seeds is None:
-        return fn(*args)
-    original = ev.vset
-    try:
-        groups = tuple(_scenarios.with_seeds(g, s) for g, s in zip(vset.groups, seeds))
-        ev.vset = _replace_groups(vset, groups)
-        return fn(*args)
-    finally:
-        ev.vset = original
-
-
-def _replace_groups(vset, groups):
-    from dataclasses import replace
-
-    return replace(vset, groups=groups)
+def _given(seeds) -> dict:
+    """``seeds=seeds`` for the evaluator where a step draws new noise seeds."""
+    return {} if seeds is None else {"seeds": seeds}
 
 
 def _new_seeds(key, vset) -> list:
@@ -405,10 +303,3 @@ def _new_seeds(key, vset) -> list:
         seeds = jax.random.randint(jax.random.fold_in(key, i), (g.size,), 0, 2**31 - 1)
         out.append(np.asarray(seeds))
     return out
-
-
-def _bar(job, total, initial, progress):
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, initial=initial, desc=f"tune {job.name}", unit="step",
-                disable=not progress, dynamic_ncols=True)  # fmt: skip

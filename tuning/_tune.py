@@ -3,7 +3,8 @@
 import time
 from pathlib import Path
 
-from jaxlos import MAX_VARIANT_STEPS, MAX_VARIANTS, check_size, claim_out_dir, read_toml, write_json
+from jaxlos import read_toml
+from jaxlos.internal import MAX_VARIANT_STEPS, MAX_VARIANTS, check_size, claim_out_dir
 
 from . import _checkpoint, _cmaes, _report, _train
 from ._problem import prepare
@@ -36,30 +37,28 @@ def tune(job, out=None, method=None, resume=False, overwrite=False, progress=Tru
     problem = prepare(job)
     if resume:
         # refuse a foreign or damaged checkpoint before compiling
-        _checkpoint.load(out, job, method, SHAPES[method](job, problem))
+        _checkpoint.load(out, job, method, SHAPES[method](problem))
     with claim_out_dir(out, overwrite=overwrite, resume=resume) as (out, _):
         extra = {"check_chaos": True} if check_gradient and method == "grad" else {}
-        return _run(job, problem, method, out, resume, progress, on_step, report, t0, extra)
+        return _run(problem, method, out, resume, progress, on_step, report, t0, extra)
 
 
-def _run(job, problem, method, out, resume, progress, on_step, report, t0, extra=None):
+def _run(problem, method, out, resume, progress, on_step, report, t0, extra=None):
+    """problem (the job, prepared) -> method -> result -> report; each file written once."""
     if not resume:
         (out / _checkpoint.NAME).unlink(missing_ok=True)
-    result = METHODS[method](job, problem, out, resume=resume, progress=progress,
+    result = METHODS[method](problem, out, resume=resume, progress=progress,
                              on_step=on_step, **(extra or {}))  # fmt: skip
     _report.write_history(out, result.history)
-    _report.tuned_configs(job, problem, result.theta, out)
+    _report.tuned_configs(problem, result.theta, out)
     summary = None
     if report:
         t1 = time.perf_counter()
-        runs = _report.evaluate(job, problem, result.theta)
-        summary = _report.write_report(
-            job, problem, result, runs, out,
-            extra={"timing": {"tuning_s": t1 - t0, "report_s": time.perf_counter() - t1}},
-        )  # fmt: skip
-        summary["timing"]["total_s"] = time.perf_counter() - t0
-        summary["out"] = str(out)
-        write_json(out / "report.json", summary)
+        runs = _report.evaluate(problem, result.theta)
+        t2 = time.perf_counter()  # the report's files are written after: not timed
+        timing = {"tuning_s": t1 - t0, "report_s": t2 - t1, "total_s": t2 - t0}
+        summary = _report.write_report(problem, result, runs, out,
+                                       extra={"timing": timing, "out": str(out)})  # fmt: skip
     return result, summary
 
 

@@ -6,14 +6,16 @@ From code::
     from jaxlos import sweep
     spec = sweep.load_spec("configs/sweep_load.toml")
     result = sweep.run_sweep(spec, out="runs/sweep_load")     # result.table: numpy columns
-    values = jaxlos.draw_values({"plant.inertia_scale": [0.8, 1.2]}, n=256, seed=0)
+    values = sweep.draw_values({"plant.inertia_scale": [0.8, 1.2]}, n=256, seed=0)
     params = jaxlos.load_batch("configs/case2.toml", values)   # batched Params
     metrics = sweep.run_batch(params)                          # "pitch.rms_error_deg_s" -> array
 
-Draws, batches, groups and chunks are jaxlos' variants layer (`jaxlos.Draw`,
-`jaxlos.load_batch`, `jaxlos.Group`, `jaxlos.plan_chunks`), shared with `jaxlos tune`.
+Draws, batches, groups and chunks are jaxlos' variants layer (`jaxlos.load_batch`;
+`jaxlos.internal.Draw`, `Group`, `plan_chunks`), shared with `jaxlos tune`.
 """
 
+from .._variants import Draw as Draw
+from .._variants import draw_values as draw_values
 from ._grid import Variants as Variants
 from ._grid import build_variants as build_variants
 from ._grid import grid_values as grid_values
@@ -38,4 +40,6 @@ __all__ = [
     "run_sweep",
     "SweepResult",
     "read_table",
+    "Draw",
+    "draw_values",
 ]

@@ -3,7 +3,7 @@ batched `Params` by `jaxlos.load_batch` (the one loader of batches).
 
 Keys that set compiled structure (the horizon, the loop rates, the delay, the substeps)
 cannot vary inside one batch: the variants at each of their values are one batch, and
-`jaxlos.group_by_structure` merges the batches that compile alike.
+`jaxlos.internal.group_by_structure` merges the batches that compile alike.
 """
 
 import copy

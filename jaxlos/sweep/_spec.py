@@ -19,7 +19,7 @@ A spec's keys (see ``configs/sweep_*.toml``)::
     label = "load sine amplitude", unit = "N m", mark = 0.35, mark_label = "Case 2"
     [monte_carlo]                    # `samples` draws at every grid point
     samples = 100, seed = 0, vary_noise_seed = true
-    [[monte_carlo.draw]]             # a draw (`jaxlos.Draw`), the schema of tuning jobs
+    [[monte_carlo.draw]]             # a draw (`jaxlos.internal.Draw`), the schema of tuning jobs
     key = "plant.inertia_scale", dist = "uniform", low = 0.8, high = 1.2
     [plot]
     metric = "rms_error_deg_s"       # or a list; "pitch.rms_error_deg_s" names the axis
