@@ -45,6 +45,7 @@ from ._params import cast as cast
 from ._params import with_values as with_values
 from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
+from ._sensitivity import sensitivity as sensitivity
 from ._signals import Signal as Signal
 from ._variants import load_batch as load_batch
 
