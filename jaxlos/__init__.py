@@ -55,7 +55,7 @@ __all__ = [
     "find_config", "shipped_configs", "Params", "Smoothing", "Motor", "Signal", "SITES",
     "batch", "cast", "with_values",
     # simulation: the loop, its step and metrics
-    "simulate", "simulate_batch", "map_variants", "step", "make_step", "step_inputs",
+    "simulate", "simulate_batch", "map_variants", "sensitivity", "step", "make_step", "step_inputs",
     "init_state", "init_metrics", "update_metrics", "finalize_metrics", "LoopState",
     "SimResult", "StepInputs", "StepOutputs", "METRICS", "SITE_METRICS",
     # physics and numerics
