@@ -40,13 +40,13 @@ from ._numerics import spow as spow
 from ._params import SITES as SITES
 from ._params import Params as Params
 from ._params import Smoothing as Smoothing
-from ._params import batch as batch
 from ._params import cast as cast
 from ._params import with_values as with_values
 from ._resources import find_config as find_config
 from ._resources import shipped_configs as shipped_configs
 from ._sensitivity import sensitivity as sensitivity
 from ._signals import Signal as Signal
+from ._variants import batch as batch
 from ._variants import load_batch as load_batch
 
 __all__ = [

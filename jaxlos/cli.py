@@ -25,6 +25,26 @@ class HelpFormatter(argparse.HelpFormatter):
         return text
 
 
+def warn_every(command: str, count: int, total: int, what: str, happened: str, hint: str):
+    """One console line when every run of a command went wrong the same way: a legal
+    input whose results mean nothing should not pass as a table of numbers."""
+    if total and count == total:
+        print(f"jaxlos {command}: warning: every {what} {happened} ({count} of {total}"
+              f"{hint}", file=sys.stderr)  # fmt: skip
+
+
+def warn_all_diverged(command: str, diverged: int, total: int, what="run"):
+    warn_every(command, diverged, total, what, "diverged or overflowed",
+               ": a rate past metrics.diverge_rate_deg_s, or inf/NaN); its metrics are NaN: "
+               "check the gains, amplitudes and noise levels")  # fmt: skip
+
+
+def warn_all_saturated(command: str, saturated: int, total: int, what="run"):
+    warn_every(command, saturated, total, what, "held its current command at the limit at "
+               "every sample", ", saturated_fraction = 1): the loop never controlled the rate; "
+               "check the gains, amplitudes and noise levels")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxlos",
@@ -96,7 +116,9 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     args = build_parser().parse_args(argv)  # imports the commands; computes nothing
-    if not args.no_cache:
+    if args.no_cache:  # off, even where the environment asks JAX for a cache
+        jax.config.update("jax_enable_compilation_cache", False)
+    else:
         use_cache(cache_dir())
     return _run(args)
 

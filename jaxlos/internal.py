@@ -9,6 +9,7 @@ on is the top-level `jaxlos` namespace (``jaxlos.__all__``).
 from ._config import ConfigReader as ConfigReader
 from ._config import set_key as set_key
 from ._config import split_key as split_key
+from ._devices import chunk_size as chunk_size
 from ._devices import spread as spread
 from ._io import OutDirError as OutDirError
 from ._io import atomic_write as atomic_write
@@ -23,7 +24,6 @@ from ._variants import STRUCTURAL_KEYS as STRUCTURAL_KEYS
 from ._variants import Chunk as Chunk
 from ._variants import Draw as Draw
 from ._variants import Group as Group
-from ._variants import chunk_size as chunk_size
 from ._variants import draw_values as draw_values
 from ._variants import group_by_structure as group_by_structure
 from ._variants import parse_draw as parse_draw

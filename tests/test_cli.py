@@ -115,7 +115,7 @@ CACHED = """
 import sys, jax
 from jaxlos import cli
 rc = cli.main(sys.argv[1:])
-print("CACHE", jax.config.jax_compilation_cache_dir)
+print("CACHE", jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir)
 sys.exit(rc)
 """
 
@@ -124,11 +124,12 @@ sys.exit(rc)
 def test_the_command_keeps_its_compiles_unless_no_cache(tmp_path):
     """The `jaxlos` command keeps compiled kernels in its cache folder (JAXLOS_CACHE_DIR
     here), so a second run reads them back; ``--no-cache`` neither reads nor writes it.
-    The library alone turns nothing on (`cli.run` leaves jax.config as it is)."""
+    A cache the environment asks JAX for is off too under ``--no-cache``."""
     assert cli.cache_dir().name  # a folder of its own, from the environment
     cache = tmp_path / "cache"
     env = {**os.environ, "JAXLOS_CACHE_DIR": str(cache)}
-    env.pop("XLA_FLAGS", None)
+    for name in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR"):  # the suite's own cache: not here
+        env.pop(name, None)
     args = ["simulate", "configs/case2.toml", "--controller", "pid", *SHORT]
 
     def run(*flags, out):
@@ -137,13 +138,12 @@ def test_the_command_keeps_its_compiles_unless_no_cache(tmp_path):
                               timeout=600)  # fmt: skip
         return proc.stdout
 
-    assert "CACHE None" in run("--no-cache", out=tmp_path / "a")
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)  # JAX's own switch, as a user may set it
+    assert "CACHE False" in run("--no-cache", out=tmp_path / "a")
+    del env["JAX_COMPILATION_CACHE_DIR"]
     assert not cache.exists() or not any(cache.iterdir())
     assert f"CACHE {cache}" in run(out=tmp_path / "b")
     kept = sorted(p.name for p in cache.iterdir())
     assert kept  # the loop's kernel among them
     run(out=tmp_path / "c")  # read back: nothing new to keep
     assert sorted(p.name for p in cache.iterdir()) == kept
-    import jax
-
-    assert jax.config.jax_compilation_cache_dir is None  # this process: never turned on

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos._fast import anchor
+from jaxlos import _anchor as anchor
 
 CONFIGS = jaxlos.shipped_configs()
 CASE1, CASE2 = CONFIGS / "case1.toml", CONFIGS / "case2.toml"
