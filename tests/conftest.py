@@ -40,6 +40,12 @@ if os.environ.get("JAXLOS_TEST_CACHE", "1") != "0":
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+# The `jaxlos` commands the tests start keep their own cache (`jaxlos.cli.use_cache`) in
+# the run's folder too, never in the user's (JAXLOS_CACHE_DIR set: that one).
+if "JAXLOS_CACHE_DIR" not in os.environ:
+    _COMMANDS = _CACHE if os.environ.get("JAXLOS_TEST_CACHE", "1") != "0" else tempfile.mkdtemp()
+    atexit.register(shutil.rmtree, _COMMANDS, ignore_errors=True)
+    os.environ["JAXLOS_CACHE_DIR"] = _COMMANDS
 
 
 # --- shared fixtures (added by the core test suite) ---------------------------------
