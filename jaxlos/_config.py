@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _signals
+from . import _hardware, _signals
 from ._motor import Motor
 from ._params import MODES, SITES, Axis, Base, Params, Plant, Sim, Smoothing
 from .controllers import CONTROLLERS, STWGains, stw
@@ -204,7 +204,7 @@ def _gains(r: _Reader, spec):
     return spec.gains(**values)
 
 
-def _axis(r: _Reader, name, motor: Motor, default_ref) -> Axis:
+def _axis(r: _Reader, name, motor: Motor, default_ref, body_inertia) -> Axis:
     a = r.sub(name)
     controller = a.string("controller", "sosmc_ftdo", tuple(CONTROLLERS))
     spec = CONTROLLERS[controller]
@@ -212,14 +212,16 @@ def _axis(r: _Reader, name, motor: Motor, default_ref) -> Axis:
     c = a.sub("current_gains")
     current = STWGains(**{k: c.number(k, v, positive=True) for k, v in stw.DEFAULTS.items()})
     c.done()
+    viscous, hardware = _hardware.read_axis(a, body_inertia, FRICTION)
     axis = Axis(
         gains=gains,
         current_gains=current,
         motor=motor,
-        friction=a.number("friction", FRICTION, nonnegative=True),
+        friction=viscous,
         reference=_signal(a, "reference_deg_s", default_ref, DEG),
         load=_signal(a, "load_torque"),
         prescribed_rate=_signal(a, "prescribed_rate_deg_s", 0.0, DEG, chirps=False),
+        hardware=hardware,
         controller=controller,
     )
     a.done()
@@ -308,14 +310,19 @@ def params_from_dict(table: dict, source="<dict>") -> Params:
     base = Base(*(_signal(b, f"{c}_deg_s", 0.0, DEG) for c in "pqr"))
     b.done()
 
-    pitch = _axis(root, "pitch", motor, 60.0)
-    yaw = _axis(root, "yaw", motor, 0.0)
+    # The body inertia each axis' motor drives at zero joint angles (a resonance given by
+    # its frequency needs it).
+    J_A, J_K, scale = J_A_nom + dJ_A, J_K_nom + dJ_K, plant.inertia_scale
+    pitch = _axis(root, "pitch", motor, 60.0, scale * J_A[1, 1])
+    yaw = _axis(root, "yaw", motor, 0.0, scale * (J_K[2, 2] + J_A[2, 2]))
     root.done()
 
     sim = Sim(
         dt=np.asarray(1.0 / current_hz), gyro_std=gyro_std, seed=seed,
         **metric_values, mode=mode, n_rate=n_rate, n_current=n_current, substeps=substeps,
-        delay=delay, gyro_noise=bool(np.any(gyro_std > 0)), anti_windup=anti_windup,
+        delay=delay, anti_windup=anti_windup,
+        gyro_noise=bool(np.any(gyro_std > 0)) or any(np.any(a.hardware.gyro.arw > 0)
+                                                     for a in (pitch, yaw)),
         circular_voltage_limit=circular,
     )  # fmt: skip
     return Params(sim=sim, plant=plant, base=base, pitch=pitch, yaw=yaw, smoothing=smoothing)

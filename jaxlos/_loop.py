@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import _devices, _metrics, _motor, _params, _plant, _signals
+from . import _devices, _hardware, _metrics, _motor, _params, _plant, _signals
 from ._fast import anchor, log_positive, sin_cos
 from ._params import SITES, Params, nominal_model
 from .controllers import CONTROLLERS, RateMeasurement, stw
@@ -31,6 +31,7 @@ class AxisState:
     stw_d: jax.Array  # STW integral of the id loop
     stw_q: jax.Array  # STW integral of the iq loop
     queue: jax.Array  # commands waiting out the computation delay, oldest first
+    gyro_bias: jax.Array | None = None  # the gyro's Gauss-Markov bias (when it has one)
 
 
 @jax.tree_util.register_dataclass
@@ -45,10 +46,13 @@ class LoopState:
 @dataclass(frozen=True)
 class StepInputs:
     """What drives one rate-loop period from outside: the sample number ``index``
-    (``t = index * rate_period``) and standard-normal gyro noise draws per axis."""
+    (``t = index * rate_period``) and standard-normal gyro noise draws per axis; with a
+    gyro bias or a noisy current sensor, ``hardware_noise`` (axes x
+    `_hardware.noise_per_axis`): the bias draw, then i_d, i_q draws per current period."""
 
     index: jax.Array
     gyro_noise: jax.Array
+    hardware_noise: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -79,7 +83,8 @@ def init_state(params: Params) -> LoopState:
         axis = params.axis(name)
         ctrl = CONTROLLERS[axis.controller].init(axis.gains, dtype)
         z = jnp.zeros((), dtype)
-        axes.append(AxisState(ctrl, z, z, jnp.zeros((params.sim.delay,), dtype)))
+        bias = _initial_bias(params, name, dtype) if axis.hardware.gyro.biased else None
+        axes.append(AxisState(ctrl, z, z, jnp.zeros((params.sim.delay,), dtype), bias))
     plant = _plant.initial_state(params, dtype)
     t0 = jnp.zeros((), dtype)
     return LoopState(plant, tuple(axes), anchor.at(loop_params(params), t0, _plant.unstack(plant)))
@@ -118,7 +123,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         ax = state.axes[k]
         pending = ax.queue[0] if sim.delay > 0 else None
         meas = RateMeasurement(
-            rate=rate + sim.gyro_std * inputs.gyro_noise[k],
+            rate=_measured_rate(params, name, k, x, rate, ax, inputs),
             rate_ref=rate_ref,
             rate_ref_dot=rate_ref_dot,
             b=b,
@@ -138,7 +143,10 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
             applied, queue = cmd, ax.queue
         cmds.append(cmd)
         applied_cmds.append(applied)
-        new_axes.append(AxisState(ctrl, ax.stw_d, ax.stw_q, queue))
+        bias = ax.gyro_bias
+        if axis.hardware.gyro.biased:
+            bias = _hardware.bias_next(axis.hardware.gyro, bias, Ts, inputs.hardware_noise[k, 0])
+        new_axes.append(AxisState(ctrl, ax.stw_d, ax.stw_q, queue, bias))
         outs.append(
             dict(
                 rate=rate,
@@ -153,6 +161,8 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
             )
         )
         site.update(stw_d=-x.i_d[k], stw_q=applied - x.i_q[k])
+        if axis.hardware.friction.on:
+            site.update(friction=_plant.friction_rate(params, x, k, name))
         site_args.append({n: site.get(n, jnp.zeros_like(rate)) for n in SITES})
 
     widths = params.smoothing
@@ -165,12 +175,13 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         for k, name in enumerate(params.axes):
             axis = params.axis(name)
             m = axis.motor
+            i_d, i_q = _sensed_currents(axis, x.i_d[k], x.i_q[k], inputs, k, j)
             ud, vd = stw.voltage(
-                axis.current_gains, stw_d[k], 0.0, x.i_d[k], m.Rs, m.L, sim.dt, widths.stw_d
+                axis.current_gains, stw_d[k], 0.0, i_d, m.Rs, m.L, sim.dt, widths.stw_d
             )
             iq_ref = applied_cmds[k]
             uq, vq = stw.voltage(
-                axis.current_gains, stw_q[k], iq_ref, x.i_q[k], m.Rs, m.L, sim.dt, widths.stw_q
+                axis.current_gains, stw_q[k], iq_ref, i_q, m.Rs, m.L, sim.dt, widths.stw_q
             )
             ud, uq = _motor.limit_voltage(m, ud, uq, sim.circular_voltage_limit)
             u_d.append(ud), u_q.append(uq), nd.append(vd), nq.append(vq)
@@ -192,12 +203,59 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
     (x, stw_d, stw_q, end), _ = jax.lax.scan(
         current_period, (x, stw_d, stw_q, now), jnp.arange(sim.n_current)
     )
-    new_axes = tuple(AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue) for k, a in enumerate(new_axes))
+    new_axes = tuple(
+        AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue, a.gyro_bias) for k, a in enumerate(new_axes)
+    )
     sites = {n: jnp.stack([a[n] for a in site_args]) for n in SITES}
     outputs = StepOutputs(
         time=t, sites=sites, **{key: jnp.stack([o[key] for o in outs]) for key in outs[0]}
     )
     return LoopState(_plant.stack(x), new_axes, end), outputs
+
+
+def _measured_rate(params: Params, name, k, x, rate, ax: AxisState, inputs: StepInputs):
+    """What axis ``k``'s gyro reports at this sample: the true inertial rate plus white
+    noise of std ``noise.gyro_std_deg_s``, or the gyro model (`_hardware`) when the axis
+    has a ``[<axis>.gyro]`` table."""
+    sim, g = params.sim, params.axis(name).hardware.gyro
+    if not g.on:
+        return rate + sim.gyro_std * inputs.gyro_noise[k]
+    white = _hardware.gyro_white_std(g, sim.gyro_std, sim.rate_period) * inputs.gyro_noise[k]
+    return _hardware.gyro_output(g, x.gyro[k] if g.filtered else rate, ax.gyro_bias, white)
+
+
+def _sensed_currents(axis, i_d, i_q, inputs: StepInputs, k, j):
+    """The ``(i_d, i_q)`` axis ``k``'s current loops see in current period ``j``."""
+    c = axis.hardware.current_sensor
+    if not c.on:
+        return i_d, i_q
+    draws = (None, None)
+    if c.noisy:
+        row = inputs.hardware_noise[k]
+        draws = tuple(jax.lax.dynamic_index_in_dim(row, 1 + 2 * j + n, keepdims=False)
+                      for n in (0, 1))  # fmt: skip
+    return _hardware.sensed_current(c, i_d, draws[0]), _hardware.sensed_current(c, i_q, draws[1])
+
+
+def _hardware_key(seed):
+    """The stream of the hardware effects' draws: split off the seed's key, so that the
+    gyro's white-noise stream (``fold_in`` of the seed's key) is the one it always was."""
+    return jax.random.split(jax.random.key(seed))[1]
+
+
+def _initial_bias(params: Params, name, dtype):
+    """The gyro's bias at switch-on: a draw from its stationary distribution."""
+    k = params.axes.index(name)
+    draw = jax.random.normal(jax.random.fold_in(_hardware_key(params.sim.seed), k), (), dtype)
+    g = params.axis(name).hardware.gyro
+    return g.bias_std * draw
+
+
+def hardware_draws(seed, index, n_axes: int, n_per_axis: int, dtype):
+    """Standard-normal draws ``(n_axes, n_per_axis)`` of rate sample ``index`` for the
+    hardware effects: one counter-based key per sample, whatever the grouping."""
+    key = jax.random.fold_in(jax.random.fold_in(_hardware_key(seed), n_axes), index)
+    return jax.random.normal(key, (n_axes, n_per_axis), dtype)
 
 
 def make_step():
@@ -235,9 +293,13 @@ def step_inputs(params: Params, index) -> StepInputs:
     n_axes = len(params.axes)
     dtype = jnp.result_type(params.sim.dt)
     index = jnp.asarray(index)
+    extra = _hardware.noise_per_axis(params)
+    hw = hardware_draws(params.sim.seed, index, n_axes, extra, dtype) if extra else None
     if not params.sim.gyro_noise:
-        return StepInputs(index, jnp.zeros((n_axes,), dtype))
-    return StepInputs(index, gyro_draws(jax.random.key(params.sim.seed), index, n_axes, dtype))
+        return StepInputs(index, jnp.zeros((n_axes,), dtype), hw)
+    return StepInputs(
+        index, gyro_draws(jax.random.key(params.sim.seed), index, n_axes, dtype), hw
+    )
 
 
 def init_metrics(params: Params) -> tuple:

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._hardware import Hardware
 from ._motor import Motor
 from ._signals import Signal
 from .controllers import STWGains
@@ -83,7 +84,8 @@ def unpacked(plant: Plant) -> LoopPlant:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Axis:
-    """One controlled axis: its motor, friction, loads, reference and controller gains."""
+    """One controlled axis: its motor, friction, loads, reference and controller gains,
+    and the hardware effects beyond the paper (`_hardware`, each off by default)."""
 
     gains: Any  # the controller's gain dataclass
     current_gains: STWGains
@@ -92,6 +94,7 @@ class Axis:
     reference: Signal  # inertial rate reference, rad/s
     load: Signal  # load torque opposing positive rotation, N m
     prescribed_rate: Signal  # yaw joint rate when the yaw motion is prescribed, rad/s
+    hardware: Hardware  # friction with stiction, resonance, gyro, current sensor
     controller: str = static()
 
 
@@ -105,7 +108,7 @@ class Base:
     r: Signal
 
 
-SITES = ("sliding", "ftdo_0", "ftdo_1", "ftdo_2", "stw_d", "stw_q")
+SITES = ("sliding", "ftdo_0", "ftdo_1", "ftdo_2", "stw_d", "stw_q", "friction")
 
 
 @jax.tree_util.register_dataclass
@@ -121,6 +124,7 @@ class Smoothing:
     ftdo_2: jax.Array  # FTDO level 2, z2 - v1, rad/s^3
     stw_d: jax.Array  # STW d-axis current error, A
     stw_q: jax.Array  # STW q-axis current error, A
+    friction: jax.Array  # the friction's rate (joint, or rotor with a resonance), rad/s
 
     @classmethod
     def exact(cls, dtype=float):

@@ -11,12 +11,13 @@ sliced in every RK4 stage. `PlantState` with arrays over the axes is what the lo
 and the results hold (`stack`).
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
-from . import _gimbal, _motor, _signals
+from . import _gimbal, _hardware, _motor, _signals
 from ._fast import sin_cos
 from ._params import Params
 
@@ -24,12 +25,18 @@ from ._params import Params
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class PlantState:
-    """Joint angles/rates and motor currents of the driven axes (``params.axes`` order)."""
+    """Joint angles/rates and motor currents of the driven axes (``params.axes`` order);
+    with a hardware effect that has its own dynamics (`_hardware`), its states too (for
+    every axis when any axis has it; None when none has it)."""
 
     angle: jax.Array
     rate: jax.Array
     i_d: jax.Array
     i_q: jax.Array
+    twist: jax.Array | None = None  # resonance: rotor angle less body joint angle, rad
+    rotor_rate: jax.Array | None = None  # resonance: the rotor's joint rate, rad/s
+    gyro: jax.Array | None = None  # gyro low-pass: its output y, rad/s
+    gyro_rate: jax.Array | None = None  # and dy/dt, rad/s^2
 
 
 @jax.tree_util.register_dataclass
@@ -63,7 +70,11 @@ class Exogenous:
 
 def initial_state(params: Params, dtype) -> PlantState:
     z = jnp.zeros((len(params.axes),), dtype)
-    return PlantState(z, z, z, z)
+    two_mass = _hardware.any_axis(params, "resonance")
+    filtered = _hardware.any_axis(params, "gyro", "filtered")
+    return PlantState(
+        z, z, z, z, *((z, z) if two_mass else (None, None)), *((z, z) if filtered else (None, None))
+    )
 
 
 def unstack(x: PlantState) -> PlantState:
@@ -73,7 +84,7 @@ def unstack(x: PlantState) -> PlantState:
 
 def stack(x: PlantState) -> PlantState:
     """Inverse of `unstack`."""
-    return PlantState(*(jnp.stack(f) for f in (x.angle, x.rate, x.i_d, x.i_q)))
+    return jax.tree_util.tree_map(jnp.stack, x, is_leaf=lambda f: isinstance(f, tuple))
 
 
 def scenario_signals(params: Params) -> tuple:
@@ -121,12 +132,7 @@ def mechanics(params: Params, x: PlantState, exo: Exogenous, trig=None):
     if trig is None:
         trig = tuple(sin_cos(a) for a in joint_angles(params, x, exo))
     J_A, J_K = params.plant.J_A, params.plant.J_K
-    net = tuple(  # eq. (5): motor torque less viscous friction and load
-        _motor.torque(params.axis(name).motor, x.i_q[k])
-        - params.axis(name).friction * x.rate[k]
-        - exo.load[k]
-        for k, name in enumerate(params.axes)
-    )
+    net = tuple(_net_torque(params, x, exo, k, name) for k, name in enumerate(params.axes))
     if params.sim.mode == "pitch":
         _, dv1, ddv1 = exo.yaw
         ddv2, kin = _gimbal.pitch_acceleration_tuples(
@@ -140,18 +146,75 @@ def mechanics(params: Params, x: PlantState, exo: Exogenous, trig=None):
     return acc, Kinematics(*kin)
 
 
+def _net_torque(params: Params, x: PlantState, exo: Exogenous, k: int, name: str):
+    """Net torque on the gimbal body of axis ``k`` about its joint (eq. 5): the motor's
+    torque less friction and load; with a resonance the shaft's spring torque less load
+    (the motor and the friction then act on the rotor, `rotor_acceleration`)."""
+    axis = params.axis(name)
+    hw = axis.hardware
+    if hw.resonance.on:
+        spring = _hardware.spring_torque(hw.resonance, x.twist[k], x.rotor_rate[k], x.rate[k])
+        return spring - exo.load[k]
+    tau = _motor.torque(axis.motor, x.i_q[k]) - axis.friction * x.rate[k]
+    if hw.friction.on:
+        tau = tau - _hardware.friction_torque(hw.friction, x.rate[k], params.smoothing.friction)
+    return tau - exo.load[k]
+
+
+def friction_rate(params: Params, x: PlantState, k: int, name: str):
+    """The rate the joint friction acts on: the rotor's with a resonance, else the joint's."""
+    return x.rotor_rate[k] if params.axis(name).hardware.resonance.on else x.rate[k]
+
+
+def rotor_acceleration(params: Params, x: PlantState, exo: Exogenous, kin, k: int, name: str):
+    """Two-mass axis: ``dwm/dt = (T_e - T_s - B wm - T_f(wm)) / Jm - a_stator``, the rotor's
+    joint acceleration (its inertial one less the stator frame's about the axis)."""
+    axis = params.axis(name)
+    hw = axis.hardware
+    wm = x.rotor_rate[k]
+    tau = _motor.torque(axis.motor, x.i_q[k]) - axis.friction * wm
+    if hw.friction.on:
+        tau = tau - _hardware.friction_torque(hw.friction, wm, params.smoothing.friction)
+    tau = tau - _hardware.spring_torque(hw.resonance, x.twist[k], wm, x.rate[k])
+    accel = tau / hw.resonance.rotor_inertia
+    return accel - _hardware.stator_acceleration(params, name, kin, exo)
+
+
 def derivative(params: Params, x: PlantState, u_d, u_q, exo: Exogenous, trig=None) -> PlantState:
     """Time derivative of the plant state (`unstack` form) with dq voltages ``u_d, u_q``
     (tuples over the axes) held; ``exo`` and ``trig`` as in `mechanics`."""
-    acc, _ = mechanics(params, x, exo, trig)
+    acc, kin = mechanics(params, x, exo, trig)
     did, diq = [], []
     for k, name in enumerate(params.axes):  # eq. (6): the PMSM's dq currents
         a, b = _motor.current_derivatives(
-            params.axis(name).motor, x.i_d[k], x.i_q[k], x.rate[k], u_d[k], u_q[k]
-        )
+            params.axis(name).motor, x.i_d[k], x.i_q[k], friction_rate(params, x, k, name),
+            u_d[k], u_q[k],
+        )  # fmt: skip
         did.append(a)
         diq.append(b)
-    return PlantState(x.rate, acc, tuple(did), tuple(diq))
+    out = PlantState(x.rate, acc, tuple(did), tuple(diq))
+    if x.twist is not None:
+        twist, rotor = [], []
+        for k, name in enumerate(params.axes):
+            if params.axis(name).hardware.resonance.on:
+                twist.append(x.rotor_rate[k] - x.rate[k])
+                rotor.append(rotor_acceleration(params, x, exo, kin, k, name))
+            else:  # another axis has a resonance: this one's rotor states stay at rest
+                twist.append(jnp.zeros_like(x.rate[k])), rotor.append(jnp.zeros_like(x.rate[k]))
+        out = dataclasses.replace(out, twist=tuple(twist), rotor_rate=tuple(rotor))
+    if x.gyro is not None:
+        y, dy = [], []
+        for k, name in enumerate(params.axes):
+            g = params.axis(name).hardware.gyro
+            if g.filtered:
+                a, b = _hardware.gyro_filter_derivative(
+                    g, x.gyro[k], x.gyro_rate[k], kin.rate(name)
+                )
+            else:
+                a, b = jnp.zeros_like(x.rate[k]), jnp.zeros_like(x.rate[k])
+            y.append(a), dy.append(b)
+        out = dataclasses.replace(out, gyro=tuple(y), gyro_rate=tuple(dy))
+    return out
 
 
 def rk4(f, x, h, substeps: int = 1):

@@ -9,6 +9,7 @@ computes an anchor from scratch every `REANCHOR` rate samples, so that rounding 
 build up. Results equal evaluating each stage from scratch to a few ulp.
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -73,7 +74,7 @@ def attach(params, x, anchor: Anchor):
     same values, but as the anchor's own arrays the first stage recognizes them and uses
     the anchor's sin/cos as they are (a loop carry gives state and anchor separate arrays)."""
     angles = anchor.angles[1:] if params.sim.mode == "pitch" else anchor.angles
-    return _plant.PlantState(tuple(angles), x.rate, x.i_d, x.i_q)
+    return dataclasses.replace(x, angle=tuple(angles))
 
 
 def stage(params, t, tau, x, anchor: Anchor):
