@@ -377,6 +377,10 @@ def test_hardware_scenario_runs_batched_with_every_effect(hardware_batch):
     lsb = 0.001 * DEG
     np.testing.assert_allclose(meas / lsb, np.round(meas / lsb), atol=1e-6)  # quantized
     assert not np.allclose(meas[0], meas[1])  # the variants differ
+    # the friction sign's smoothing width is a leaf that reaches the loop: no recompile
+    wide = jaxlos.with_values(p, {"smoothing.friction": np.full((2,), 1e-2)})
+    m2 = jaxlos.simulate_batch(wide, trace_every=1).metrics["pitch"]
+    assert not np.allclose(np.asarray(m2["rms_current_a"]), np.asarray(m["rms_current_a"]))
 
 
 def test_hardware_leaves_are_differentiable():

@@ -26,7 +26,9 @@ def _load(tmp_path, text):
 def test_smoothing_table_sets_each_width(tmp_path):
     p = _load(tmp_path, "[smoothing]\nsliding = 1e-3\nftdo_2 = 4.0\nstw_q = 0.5\n")
     got = {s: float(getattr(p.smoothing, s)) for s in jaxlos.SITES}
-    assert got == dict(sliding=1e-3, ftdo_0=0.0, ftdo_1=0.0, ftdo_2=4.0, stw_d=0.0, stw_q=0.5)
+    assert got == dict(
+        sliding=1e-3, ftdo_0=0.0, ftdo_1=0.0, ftdo_2=4.0, stw_d=0.0, stw_q=0.5, friction=0.0
+    )
     exact = _load(tmp_path, "")
     assert all(float(getattr(exact.smoothing, s)) == 0.0 for s in jaxlos.SITES)
 
@@ -56,10 +58,12 @@ def test_each_width_acts_at_its_own_site_in_one_compile(compile_log):
     changes the run (it reaches a sign there), widths are leaves (one compile), and the
     run with every width 0 is the exact model of a plain `simulate`."""
     p = jaxlos.load_config(CONFIGS / "case2.toml", SHORT)
-    n = len(jaxlos.SITES)
+    # Case 2 has no Coulomb friction: its site is checked in tests/test_hardware.py.
+    sites = tuple(s for s in jaxlos.SITES if s != "friction")
+    n = len(sites)
     widths = {
         s: np.concatenate([[0.0], np.where(np.arange(n) == i, w, 0.0)])
-        for i, (s, w) in enumerate(zip(jaxlos.SITES, (1e-2, 1e-2, 1.0, 10.0, 0.5, 0.5)))
+        for i, (s, w) in enumerate(zip(sites, (1e-2, 1e-2, 1.0, 10.0, 0.5, 0.5)))
     }
     batch = jaxlos.batch(p, n + 1)
     batch = jaxlos.with_values(batch, {f"smoothing.{s}": w for s, w in widths.items()})
@@ -68,7 +72,7 @@ def test_each_width_acts_at_its_own_site_in_one_compile(compile_log):
     assert len(compile_log) - before >= 1
     rms = np.asarray(m["rms_error_deg_s"])
     current = np.asarray(m["rms_current_a"])
-    for i, s in enumerate(jaxlos.SITES):
+    for i, s in enumerate(sites):
         own = np.asarray(m[f"site_rms_{s}"])  # in float32 the d loop moves only its own error
         moved = (rms[i + 1] != rms[0]) or (current[i + 1] != current[0]) or (own[i + 1] != own[0])
         assert moved, f"width of {s} changed nothing"
