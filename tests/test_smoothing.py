@@ -87,14 +87,17 @@ def test_each_width_acts_at_its_own_site_in_one_compile(compile_log):
 
 def test_site_rms_metrics():
     """The sliding site's steady RMS is the rate error's (no gyro noise: the controller
-    sees the true rate); every other site of SOSMC+FTDO and of the STW loops is active;
+    sees the true rate); every other site of SOSMC+FTDO and of the STW loops is active
+    (the friction sign's only with a friction table);
     PID has none of the rate-loop sites (0) but the same STW ones."""
     p = jaxlos.load_config(CONFIGS / "case2.toml", SHORT)
     m = jaxlos.simulate(p).metrics["pitch"]
     deg = 180.0 / np.pi
     assert float(m["site_rms_sliding"]) * deg == pytest.approx(float(m["rms_error_deg_s"]))
     for name in jaxlos.SITE_METRICS:
-        assert float(m[name]) > 0, name
+        if name != "site_rms_friction":  # Case 2 has no Coulomb friction: 0
+            assert float(m[name]) > 0, name
+    assert float(m["site_rms_friction"]) == 0.0
     q = jaxlos.load_config(CONFIGS / "case2.toml", {**SHORT, "pitch.controller": "pid"})
     mq = jaxlos.simulate(q).metrics["pitch"]
     for s in ("sliding", "ftdo_0", "ftdo_1", "ftdo_2"):
