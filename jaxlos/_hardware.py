@@ -291,6 +291,25 @@ def read_axis(a, body_inertia, default_viscous):
     )
 
 
+def scenario_parameters(axis_table: dict, axis: str, default_viscous) -> list:
+    """``(key, value, category)`` of an axis' friction and hardware-effect values in a
+    scenario table, for `jaxlos sensitivity`: the scalar ``friction`` or every key of the
+    friction table, and the keys given in the other effects' tables (a key left out would
+    switch a part on when set, so only given ones are listed)."""
+    friction = axis_table.get("friction", default_viscous)
+    if not isinstance(friction, dict):
+        return [(f"{axis}.friction", float(friction), "plant")]
+    defaults = dict(viscous=default_viscous, coulomb=0.0, stribeck_velocity_deg_s=1.0)
+    defaults["stiction"] = friction.get("coulomb", 0.0)
+    out = [(f"{axis}.friction.{k}", float(friction.get(k, v)), "plant")
+           for k, v in defaults.items()]  # fmt: skip
+    for effect, category in (("resonance", "plant"), ("gyro", "noise"),
+                             ("current_sensor", "noise")):  # fmt: skip
+        for k, v in axis_table.get(effect, {}).items():
+            out.append((f"{axis}.{effect}.{k}", float(v), category))
+    return out
+
+
 # -- a still gyro and its Allan deviation --------------------------------------------------
 
 

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config
+from . import _config, _hardware
 from ._config import ConfigError, params_from_dict, read_toml, set_key, split_key
 from ._devices import map_variants
 from ._loop import simulate, simulate_batch
@@ -134,8 +134,7 @@ def scenario_parameters(table: dict, source="<config>") -> list:
         for group, defaults in (("gains", spec.defaults), ("current_gains", stw.DEFAULTS)):
             out += [(f"{axis}.{group}.{k}", float(_get(table, f"{axis}.{group}.{k}", v)),
                      "gains") for k, v in defaults.items()]  # fmt: skip
-        out.append((f"{axis}.friction", float(_get(table, f"{axis}.friction", _config.FRICTION)),
-                    "plant"))  # fmt: skip
+        out += _hardware.scenario_parameters(table.get(axis, {}), axis, _config.FRICTION)
         ref = 60.0 if axis == "pitch" else 0.0  # the loader's default reference
         out += [(k, v, "reference") for k, v in _signal_parameters(
             table, f"{axis}.reference_deg_s", ref)]  # fmt: skip
