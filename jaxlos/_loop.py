@@ -253,9 +253,22 @@ def _initial_bias(params: Params, name, dtype):
 
 def hardware_draws(seed, index, n_axes: int, n_per_axis: int, dtype):
     """Standard-normal draws ``(n_axes, n_per_axis)`` of rate sample ``index`` for the
-    hardware effects: one counter-based key per sample, whatever the grouping."""
-    key = jax.random.fold_in(jax.random.fold_in(_hardware_key(seed), n_axes), index)
-    return jax.random.normal(key, (n_axes, n_per_axis), dtype)
+    hardware effects, counter-based as `gyro_draws` (whatever the grouping of the
+    samples), from their own stream; each hash gives two normals (Box-Muller's sine and
+    cosine)."""
+    key = _hardware_key(seed)
+    pairs = (n_per_axis + 1) // 2
+    rows = []
+    for k in range(n_axes):
+        draws = []
+        for j in range(pairs):
+            words = jax.random.key_data(jax.random.fold_in(key, (index * n_axes + k) * pairs + j))
+            u0, u1 = ((words[i].astype(dtype) + 0.5) * 2.0**-32 for i in range(2))  # in (0, 1)
+            r = jnp.sqrt(-2.0 * log_positive(u0))
+            s, c = sin_cos(2.0 * jnp.pi * u1)
+            draws += [r * c, r * s]
+        rows.append(jnp.stack(draws[:n_per_axis]))
+    return jnp.stack(rows)
 
 
 def make_step():
