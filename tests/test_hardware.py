@@ -412,3 +412,23 @@ def test_sensed_current_noise_and_quantization():
     np.testing.assert_allclose(seen / 0.005, np.round(seen / 0.005), atol=1e-9)
     np.testing.assert_allclose(seen.mean(), 1.2345, atol=5e-4)
     np.testing.assert_allclose(seen.std(), np.sqrt(0.02**2 + 0.005**2 / 12), rtol=0.03)
+
+
+def test_two_axis_mode_runs_every_effect_on_yaw():
+    """The yaw axis' path (its stator is the base; the pitch axis without effects keeps
+    its rotor states at rest) compiles and runs; a yaw mode far above the loop's bandwidth
+    leaves the yaw rate error near the rigid gimbal's."""
+    hw = jaxlos.read_toml(CONFIGS / "hardware.toml")["pitch"]
+    over = {"sim.horizon": 0.02, "metrics.steady_start": 0.01, "noise.gyro_std_deg_s": 0.0}
+    yaw = {f"yaw.{t}": hw[t] for t in ("friction", "gyro", "current_sensor")}
+    yaw["yaw.resonance"] = {"rotor_inertia": 0.004, "frequency_hz": 2000.0, "damping_ratio": 0.3}
+    rigid = jaxlos.simulate(jaxlos.load_config(CONFIGS / "two_axis.toml", over)).metrics
+    built = jaxlos.simulate(jaxlos.load_config(CONFIGS / "two_axis.toml", {**over, **yaw})).metrics
+    assert int(built["yaw"]["diverged"]) == 0 and int(built["pitch"]["diverged"]) == 0
+    assert (
+        float(built["yaw"]["site_rms_friction"]) > 0
+        and float(built["pitch"]["site_rms_friction"]) == 0
+    )
+    assert (
+        float(built["yaw"]["rms_error_deg_s"]) < 3 * float(rigid["yaw"]["rms_error_deg_s"]) + 0.05
+    )
