@@ -7,7 +7,9 @@ import pytest
 from jaxlos import cli
 
 
-@pytest.mark.parametrize("command", ["simulate", "reproduce", "sweep", "tune", "sensitivity"])
+@pytest.mark.parametrize(
+    "command", ["simulate", "reproduce", "sweep", "tune", "sensitivity", "fit"]
+)
 def test_help_says_each_default_once(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.run([command, "--help"])
