@@ -14,6 +14,9 @@ from pathlib import Path
 # copy is the checkout.
 _ROOT = Path(__file__).resolve().parent.parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _ROOT]
+# The same for the Python processes the tests start (python -c, python -m jaxlos.cli):
+# their working folder is not put first on sys.path either.
+os.environ["PYTHONSAFEPATH"] = "1"
 try:
     import jaxlos  # noqa: E402, F401 (imported here, before any test puts the checkout back)
 except ModuleNotFoundError as e:

@@ -103,7 +103,10 @@ def installed(request, tmp_path_factory):
 
 
 def _clean_env():
-    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    """The environment a user has: not the suite's PYTHONSAFEPATH, so that `python -m
+    pytest` at the root puts the checkout first on sys.path as it does for a user."""
+    drop = ("PYTHONPATH", "PYTHONHOME", "PYTHONSAFEPATH")
+    return {k: v for k, v in os.environ.items() if k not in drop}
 
 
 def test_the_suite_imports_the_installed_jaxlos():
