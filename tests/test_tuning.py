@@ -65,7 +65,8 @@ def test_widths_are_each_sites_steady_rms_per_scenario(problem, evaluator):
     for site in jaxlos.SITES:
         want = float(np.sqrt(np.mean(np.asarray(ref[f"site_rms_{site}"]) ** 2)))
         assert widths[site] == pytest.approx(want, rel=1e-6), site
-        assert widths[site] > 0, site
+        # Case 2 has no Coulomb friction: that site's sign multiplies 0, its RMS is 0
+        assert widths[site] > 0 or site == "friction", site
     rms = np.asarray(ref["rms_error_deg_s"]) * np.pi / 180
     assert widths["sliding"] == pytest.approx(float(np.sqrt(np.mean(rms**2))), rel=1e-6)
 
