@@ -375,7 +375,7 @@ def test_numpy_benchmark_loop_is_the_jaxlos_loop(x64):
         pytest.skip("the cross-check is float64")
     import sys
 
-    sys.path.insert(0, str(CONFIGS.parent))
+    sys.path.append(str(CONFIGS.parent))  # after the installed jaxlos: benchmarks only
     from benchmarks import numpy_reference
 
     diff = numpy_reference.compare_with_jaxlos(CONFIGS / "case1.toml", horizon=0.01, batch=2)

@@ -290,7 +290,7 @@ def _racer(out, barrier, queue):
 
 
 def test_two_runs_racing_into_one_new_folder(tmp_path):
-    """Defect 8: of two runs started at once into one new --out, one is refused and the
+    """Of two runs started at once into one new --out, one is refused and the
     other's results stay."""
     ctx = multiprocessing.get_context("spawn")
     for attempt in range(3):
