@@ -121,3 +121,14 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_line(
         f"XLA compiles: {len(_compiles) - hits}, kernels loaded from the run's cache: {hits}"
     )
+
+
+@pytest.fixture
+def no_simulate(monkeypatch):
+    """The command refuses before anything runs: running a simulation fails the test."""
+    from jaxlos import commands
+
+    def boom(*a, **k):
+        raise AssertionError("simulated before refusing")
+
+    monkeypatch.setattr(commands, "simulate_all", boom)

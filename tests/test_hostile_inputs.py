@@ -13,6 +13,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from _cli_checks import one_line_error as _err
 
 import jaxlos
 from jaxlos import _io, cli, commands
@@ -24,20 +25,8 @@ SHORT = {"sim.horizon": 0.01, "metrics.steady_start": 0.005}
 MAIN = "import sys; from jaxlos.cli import main; sys.exit(main())"  # `jaxlos ARGS`
 
 
-def _err(capsys):
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    return err
 
 
-@pytest.fixture
-def no_simulate(monkeypatch):
-    """The command refuses before anything runs: running a simulation fails the test."""
-
-    def boom(*a, **k):
-        raise AssertionError("simulated before refusing")
-
-    monkeypatch.setattr(commands, "simulate_all", boom)
 
 
 @pytest.fixture(scope="module")

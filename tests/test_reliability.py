@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from _cli_checks import one_line_error as _err
 from _tuning_job import write_job
 from jaxlos.tuning._tune import check_tune
 
@@ -35,20 +36,8 @@ values = [0.5, 1.0, 2.0, 1e-9]
 """
 
 
-def _err(capsys):
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    return err
 
 
-@pytest.fixture
-def no_simulate(monkeypatch):
-    """simulate refuses before anything compiles: running it fails the test."""
-
-    def boom(*a, **k):
-        raise AssertionError("simulated before refusing")
-
-    monkeypatch.setattr(commands, "simulate_all", boom)
 
 
 # -- --set pitch.controller ------------------------------------------------------------
