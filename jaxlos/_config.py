@@ -9,6 +9,7 @@ value per variant): the sweep machinery builds whole batches through this one lo
 import copy
 import math
 import re
+import reprlib
 import tomllib
 import warnings
 from pathlib import Path
@@ -41,8 +42,15 @@ class ConfigError(ValueError):
         if isinstance(got, (np.ndarray, np.generic)):
             got = got.tolist()  # 0.05, not array(0.05)
         if got is not None:
-            msg += f", got {got!r}"
+            msg += f", got {_GOT.repr(got)}"
         super().__init__(msg)
+
+
+# How an error shows the value it got: a value nested thousands of levels deep (which the
+# loaders refuse) must not overflow the stack in its own error message.
+_GOT = reprlib.Repr()
+_GOT.maxlevel, _GOT.maxdict, _GOT.maxlist, _GOT.maxtuple = 8, 24, 24, 24
+_GOT.maxstring = _GOT.maxother = 400
 
 
 class _Reader:

@@ -7,6 +7,7 @@ on is the top-level `jaxlos` namespace (``jaxlos.__all__``).
 """
 
 from ._config import ConfigReader as ConfigReader
+from ._config import check_depth as check_depth
 from ._config import set_key as set_key
 from ._config import split_key as split_key
 from ._devices import chunk_size as chunk_size

@@ -69,6 +69,22 @@ def test_deeply_nested_set_and_dict_refused(tmp_path, capsys, no_simulate):
         spec_from_dict({"config": table})
 
 
+def test_a_deep_or_huge_job_value_gets_a_short_error():
+    from _tuning_job import JOB
+    from jaxlos.tuning import parse_job
+
+    tiny = jaxlos.shipped_configs() / "tiny.toml"
+    value = 1.0
+    for i in range(5000):
+        value = {"a": value} if i % 2 else [value]
+    for key in ("name", "description"):
+        with pytest.raises(jaxlos.ConfigError, match=rf"key '{key}\.a.*': expected TOML"):
+            parse_job({**JOB, key: value}, tiny)
+        with pytest.raises(jaxlos.ConfigError, match=f"key '{key}': expected a string") as e:
+            parse_job({**JOB, key: list(range(100000))}, tiny)
+        assert len(str(e.value)) < 1000
+
+
 # -- sizes: frequency grids, reproduce, every controller ------------------------------
 
 

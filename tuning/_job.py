@@ -15,7 +15,7 @@ import jax
 import jaxlos
 from jaxlos import METRICS, SITES, ConfigError, read_toml
 from jaxlos.controllers import CONTROLLERS, stw
-from jaxlos.internal import STRUCTURAL_KEYS, parse_draw, split_key
+from jaxlos.internal import STRUCTURAL_KEYS, check_depth, parse_draw, split_key
 from jaxlos.internal import ConfigReader as _Reader
 
 # The shipped configs: the default job, and where scenario paths are looked up last.
@@ -237,11 +237,13 @@ def load_job(path=None) -> Job:
 def parse_job(table: dict, source) -> Job:
     """Validate a parsed job table; ``source`` is the file (for errors and relative paths)."""
     source = Path(source)
+    check_depth(table, source)  # a table from Python may be nested past what a file can
     root = _Reader(source, table)
     name = root.raw("name", source.stem)
     description = root.raw("description", "")
-    if not isinstance(name, str):
-        raise root.error("name", "a string", name)
+    for key, value in (("name", name), ("description", description)):
+        if not isinstance(value, str):
+            raise root.error(key, "a string", value)
 
     t = root.sub("tune")
     controller = t.string("controller", "sosmc_ftdo", tuple(CONTROLLERS))
