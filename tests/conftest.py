@@ -32,13 +32,16 @@ jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # One persistent compilation cache for the run, in a folder of its own (removed at the
-# end): a test that builds the same loop as an earlier one, and every `jaxlos` command
-# the tests start in a subprocess (which inherits the environment), loads the compiled
-# kernel instead of compiling it again. Nothing outlives the run. JAXLOS_TEST_CACHE=0
-# turns it off (to compare).
+# end): a test that builds the same loop as an earlier one, in this process, in another
+# of the run's workers (pytest-xdist, which inherit the environment) or in a `jaxlos`
+# command a test starts, loads the compiled kernel instead of compiling it again. Nothing
+# outlives the run. JAXLOS_TEST_CACHE=0 turns it off (to compare).
+_RUN_CACHE = "JAXLOS_TEST_RUN_CACHE"  # set by the first process of the run, for the rest
 if os.environ.get("JAXLOS_TEST_CACHE", "1") != "0":
-    _CACHE = tempfile.mkdtemp(prefix="jaxlos-tests-xla-cache-")
-    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    if _RUN_CACHE not in os.environ:
+        os.environ[_RUN_CACHE] = tempfile.mkdtemp(prefix="jaxlos-tests-xla-cache-")
+        atexit.register(shutil.rmtree, os.environ[_RUN_CACHE], ignore_errors=True)
+    _CACHE = os.environ[_RUN_CACHE]
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
     jax.config.update("jax_compilation_cache_dir", _CACHE)
@@ -113,6 +116,17 @@ def no_tuning_compile(monkeypatch):
     monkeypatch.setattr(_grad, "_compile", refuse)
     monkeypatch.setattr(jaxlos, "simulate_batch", refuse)
     monkeypatch.setattr(_report, "simulate_batch", refuse)
+
+
+def pytest_sessionfinish(session):
+    # a pytest-xdist worker hands its counts to the process that prints the summary
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["jaxlos_compiles"] = list(_compiles)
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook
+def pytest_testnodedown(node, error):
+    _compiles.extend(getattr(node, "workeroutput", {}).get("jaxlos_compiles", []))
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -165,7 +165,9 @@ def test_the_suite_starts_every_common_way(installed, where, start):
     python, _, _, src, _ = installed
     runner = [python, "-m", "pytest"] if start == "python -m pytest" else [python.parent / "pytest"]
     cwd = src if where == "root" else src / "tests"
-    # every test module is imported (collected); the one check above is run
-    args = ["-q", "-p", "no:cacheprovider", "-k", "test_the_suite_imports_the_installed_jaxlos"]
+    # every test module is imported (collected); the one check above is run, in this
+    # process (`-n 0`: workers would each collect the suite again)
+    args = ["-q", "-n", "0", "-p", "no:cacheprovider",
+            "-k", "test_the_suite_imports_the_installed_jaxlos"]  # fmt: skip
     out = _run([*runner, *args], cwd, _clean_env())
     assert out.strip().splitlines()[-1].startswith("1 passed"), out[-2000:]
