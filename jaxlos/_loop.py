@@ -70,6 +70,10 @@ class StepOutputs:
     iq_cmd: jax.Array  # current command computed at this sample (after saturation)
     i_q: jax.Array
     i_d: jax.Array
+    i_q_meas: jax.Array  # what the current sensor reported at this sample (i_q without one)
+    i_d_meas: jax.Array
+    u_q: jax.Array  # dq voltages applied over the period's first current-loop step, V
+    u_d: jax.Array
     d_hat: jax.Array  # disturbance estimate used at this sample (0 without observer)
     d_true: jax.Array  # smooth part of the lumped disturbance: dw/dt + a w - b i_q
     saturated: jax.Array
@@ -150,6 +154,7 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         if axis.hardware.gyro.biased:
             bias = _hardware.bias_next(axis.hardware.gyro, bias, Ts, inputs.hardware_noise[k, 0])
         new_axes.append(AxisState(ctrl, ax.stw_d, ax.stw_q, queue, bias))
+        i_d_meas, i_q_meas = _sensed_currents(axis, x.i_d[k], x.i_q[k], inputs, k, 0)
         outs.append(
             dict(
                 rate=rate,
@@ -158,6 +163,8 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
                 iq_cmd=cmd,
                 i_q=x.i_q[k],
                 i_d=x.i_d[k],
+                i_q_meas=i_q_meas,
+                i_d_meas=i_d_meas,
                 d_hat=d_hat,
                 d_true=rate_dot + a * rate - b * x.i_q[k],
                 saturated=jnp.abs(cmd) >= axis.motor.iq_max,
@@ -197,15 +204,18 @@ def step(params: Params, state: LoopState, inputs: StepInputs):
         x = _plant.rk4(f, x, sim.dt, sim.substeps)
         # The next period's anchor goes through the loop carry: computed inside the period
         # that uses it, XLA would recompute it in each stage's fused loop.
-        return (x, tuple(nd), tuple(nq), anchor.advanced(params, tj, start, sim.dt, x)), None
+        carry = (x, tuple(nd), tuple(nq), anchor.advanced(params, tj, start, sim.dt, x))
+        return carry, (tuple(u_d), tuple(u_q))
 
     stw_d = tuple(a.stw_d for a in new_axes)
     stw_q = tuple(a.stw_q for a in new_axes)
     # Not unrolled: measured, unrolling the two current periods gained nothing and
     # doubled the compile time of the two-axis loop.
-    (x, stw_d, stw_q, end), _ = jax.lax.scan(
+    (x, stw_d, stw_q, end), (u_d, u_q) = jax.lax.scan(
         current_period, (x, stw_d, stw_q, now), jnp.arange(sim.n_current)
     )
+    for k, o in enumerate(outs):
+        o.update(u_d=u_d[k][0], u_q=u_q[k][0])
     new_axes = tuple(
         AxisState(a.ctrl, stw_d[k], stw_q[k], a.queue, a.gyro_bias) for k, a in enumerate(new_axes)
     )

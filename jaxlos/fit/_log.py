@@ -50,9 +50,14 @@ def log_columns(traces: dict, k: int, base_deg_s: np.ndarray, every: int = 1) ->
         "t": traces["time"],
         "rate_ref_deg_s": traces["rate_ref"][:, k] * DEG,
         "gyro_deg_s": traces["rate_meas"][:, k] * DEG,
-        "iq_a": traces["i_q"][:, k],
-        "id_a": traces["i_d"][:, k],
+        # what the drive's current sensor reported, as a real log holds it
+        "iq_a": traces["i_q_meas"][:, k],
+        "id_a": traces["i_d_meas"][:, k],
         "iq_cmd_a": traces["iq_cmd"][:, k],
+        # the voltage of the sample's first current-loop period (all of it when the
+        # current loop runs at the rate loop's rate)
+        "uq_v": traces["u_q"][:, k],
+        "ud_v": traces["u_d"][:, k],
     }
     cols.update({c: base_deg_s[:, j] for j, c in enumerate(BASE_COLUMNS)})
     return {name: np.asarray(v, dtype=np.float64)[::every] for name, v in cols.items()}
