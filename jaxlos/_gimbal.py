@@ -245,6 +245,17 @@ def pitch_acceleration_tuples(J_A, J_K, omega_b, domega_b, trig, dq, ddv1, pitch
     return ddv2, _joint_kinematics(*args, (ddv1, ddv2))
 
 
+def yaw_acceleration_tuples(J_A, J_K, omega_b, domega_b, trig, dq, yaw_torque):
+    """The yaw joint acceleration with the pitch joint held (its acceleration zero, the
+    pitch motor taking whatever torque that needs): the yaw row alone, as
+    `pitch_acceleration_tuples` takes the pitch row."""
+    args = (omega_b, domega_b, trig[0], trig[1], dq)
+    zero = jnp.zeros_like(dq[0])
+    r0, _ = _yaw_pitch_rows(J_A, J_K, trig[1], _joint_kinematics(*args, (zero, zero)))
+    ddv1 = (yaw_torque - r0) / _mass_matrix(J_A, J_K, trig[1])[0][0]
+    return ddv1, _joint_kinematics(*args, (ddv1, zero))
+
+
 def joint_accelerations_tuples(J_A, J_K, omega_b, domega_b, trig, dq, torques):
     """`joint_accelerations` with every argument but the inertias as tuples, the joint
     angles as ``trig``; tuples out."""

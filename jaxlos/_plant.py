@@ -146,6 +146,31 @@ def mechanics(params: Params, x: PlantState, exo: Exogenous, trig=None):
     return acc, Kinematics(*kin)
 
 
+def one_axis_mechanics(params: Params, name: str, x: PlantState, exo: Exogenous):
+    """Axis ``name``'s joint acceleration and the kinematics with the other joint not
+    driven by its motor: in pitch mode the yaw joint follows its prescribed rate (as in
+    `mechanics`); in two-axis mode the other joint is held (rate and acceleration zero,
+    at the angle in ``x``), as in an identification run with that axis locked. ``x`` in
+    `unstack` form; the other axis' rate in it is ignored."""
+    if params.sim.mode == "pitch":
+        acc, kin = mechanics(params, x, exo)
+        return acc[0], kin
+    k = params.axes.index(name)
+    trig = tuple(sin_cos(a) for a in joint_angles(params, x, exo))
+    J_A, J_K = params.plant.J_A, params.plant.J_K
+    net = _net_torque(params, x, exo, k, name)
+    zero = jnp.zeros_like(x.rate[k])
+    if name == "yaw":
+        acc, kin = _gimbal.yaw_acceleration_tuples(
+            J_A, J_K, exo.base_rate, exo.base_acc, trig, (x.rate[k], zero), net
+        )
+    else:
+        acc, kin = _gimbal.pitch_acceleration_tuples(
+            J_A, J_K, exo.base_rate, exo.base_acc, trig, (zero, x.rate[k]), zero, net
+        )
+    return acc, Kinematics(*kin)
+
+
 def _net_torque(params: Params, x: PlantState, exo: Exogenous, k: int, name: str):
     """Net torque on the gimbal body of axis ``k`` about its joint (eq. 5): the motor's
     torque less friction and load; with a resonance the shaft's spring torque less load
