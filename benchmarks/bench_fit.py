@@ -3,7 +3,7 @@ configs/calibration.toml with J +20% and viscous friction x3, gyro noise on), fi
 ``jaxlos fit`` in a fresh process from the nominal values, compile included. Target: at
 most 60 s on 2 cores. Also the measurements that chose the formulation.
 
-    python benchmarks/bench_fit.py [budget] [chaos] [windows] [sampling] [--out DIR]
+    python benchmarks/bench_fit.py [budget] [chaos] [windows] [sampling] [eiv] [--out DIR]
 
 - budget: the command's wall time from start to written files, --starts 1 and 4.
 - chaos: how far a relative change of 1e-6 in the inertia moves the rate, closed loop
@@ -11,6 +11,9 @@ most 60 s on 2 cores. Also the measurements that chose the formulation.
 - sampling: the friction bias of a log whose current loop runs faster than its samples.
 - windows: the fitted values and standard errors for one window (single shooting) and
   multiple-shooting windows of 0.5 s and 0.1 s.
+- eiv: the measured current's noise as an input error (configs/calibration_hardware.toml,
+  every hardware effect on, 20 noise seeds): 2-sigma coverage of the measured current's
+  replay with and without the Kalman gain, and of the current command's replay.
 
 The cores may be shared with other work: run it on an idle machine for numbers to quote.
 """
@@ -141,6 +144,89 @@ def sampling(out: Path):
         print(f"| {hz / 1000:g} kHz | {j:.6g} | {b:.5g} | {bias:+.1f}% |")
 
 
+HW_CONFIG = ROOT / "configs" / "calibration_hardware.toml"
+HW_TRUTH = {"plant.inertia_scale": 1.2, "pitch.friction.viscous": 3 * 7.403e-5,
+            "pitch.friction.coulomb": 0.0875, "pitch.resonance.stiffness": 0.8 * 9564.0,
+            "pitch.resonance.damping": 1.5 * 0.3653}  # fmt: skip
+HW_PARAMS = [
+    "plant.inertia_scale=0.5:2", "pitch.friction.viscous=0:1e-2:lin",
+    "pitch.friction.coulomb=0.01:0.1", "pitch.load_torque.const=0:1:lin",
+    "pitch.resonance.stiffness=1000:50000", "pitch.resonance.damping=0.01:10",
+]  # fmt: skip
+HW_HORIZON = 0.5
+
+
+def hardware_logs(tmp: Path, seeds, truth=HW_TRUTH, config=HW_CONFIG, horizon=HW_HORIZON):
+    """Logs of `config` at the true values over noise seeds, in this process (one compile)."""
+    from jaxlos import cli
+
+    logs = []
+    for seed in seeds:
+        path = tmp / f"hw_{seed}.npz"
+        argv = ["simulate", str(config), "--out", str(tmp / f"sim_{seed}"), "--overwrite",
+                "--log", str(path), "--set", f"sim.seed={seed}", "--set",
+                f"sim.horizon={horizon}", "--set", "metrics.steady_start=0.1"]  # fmt: skip
+        for k, v in truth.items():
+            argv += ["--set", f"{k}={v!r}"]
+        with open("/dev/null", "w") as null:
+            import contextlib
+
+            with contextlib.redirect_stdout(null):
+                assert cli.run(argv) == 0
+        logs.append(path)
+    return logs
+
+
+def seed_fits(logs, specs, config=HW_CONFIG, horizon=HW_HORIZON, window_s=0.25, **kw):
+    """All logs' fits from the config's values in one vmapped call: per log
+    ``(values, se, undetermined, ok)``, and the fitted keys."""
+    from jaxlos.fit import _params, _run
+
+    overrides = {"sim.horizon": horizon, "metrics.steady_start": 0.1}
+    specs = [_params.parse_param(s) for s in specs]
+    setups = [_run.prepare(log, config, specs, overrides=overrides, window_s=window_s, **kw)
+              for log in logs]  # fmt: skip
+    return [p.key for p in setups[0].problem.fitted], _run.run_logs(setups)
+
+
+def coverage(keys, fits, truth):
+    import numpy as np
+
+    z = np.array([[(v[k] - truth[key]) / se[k] for k, key in enumerate(keys)]
+                  for v, se, _, _ in fits])  # fmt: skip
+    rel = np.array([[v[k] / truth[key] - 1 for k, key in enumerate(keys)] for v, _, _, _ in fits])
+    return z, rel
+
+
+def eiv(out: Path, n_seeds=20):
+    """The measured current's noise as an input error: 20 noise seeds of the hardware
+    identification run, fitted replaying the measured current with and without the
+    Kalman correction, and replaying the rate loop's current command."""
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    truth = dict(HW_TRUTH, **{"pitch.load_torque.const": 0.35})
+    logs = hardware_logs(out, range(n_seeds))
+    print("| replayed current | 2-sigma coverage | mean z^2 | per key: coverage; mean rel. "
+          "error | wall s |")  # fmt: skip
+    print("|---|---|---|---|---|")
+    for label, kw in (("iq_a, Kalman gain", {}), ("iq_a, pure replay", dict(kalman=False)),
+                      ("iq_cmd_a", dict(current="iq_cmd_a"))):  # fmt: skip
+        t0 = time.perf_counter()
+        keys, fits = seed_fits(logs, HW_PARAMS, **kw)
+        wall = time.perf_counter() - t0
+        z, rel = coverage(keys, fits, truth)
+        if not np.all(np.isfinite(z)):
+            print(f"| {label} | diverged in {np.sum(~np.isfinite(z[:, 0]))} of {n_seeds} "
+                  f"logs (non-finite residuals) | | | {wall:.0f} |", flush=True)  # fmt: skip
+            continue
+        per = "; ".join(f"{k.split('.')[-1]} {np.mean(np.abs(z[:, i]) <= 2):.2f}, "
+                        f"{np.mean(rel[:, i]):+.2%}" for i, k in enumerate(keys))  # fmt: skip
+        print(f"| {label} | {np.mean(np.abs(z) <= 2):.3f} | {np.mean(z**2):.3g} | {per} | "
+              f"{wall:.0f} |", flush=True)  # fmt: skip
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="*", default=["budget"])
@@ -153,7 +239,8 @@ def main(argv=None):
         for what in args.what:
             print(f"\n## {what}\n")
             run = {"budget": lambda: budget(out, log), "chaos": chaos,
-                   "windows": lambda: windows(out, log), "sampling": lambda: sampling(out)}
+                   "windows": lambda: windows(out, log), "sampling": lambda: sampling(out),
+                   "eiv": lambda: eiv(out)}
             run[what]()
 
 

@@ -9,111 +9,125 @@ import pytest
 
 import jaxlos
 from jaxlos import cli
-from jaxlos.fit import _log, _problem, _run
+from jaxlos.fit import _log, _run
 
 CONFIG = jaxlos.shipped_configs() / "calibration.toml"
+HW_CONFIG = jaxlos.shipped_configs() / "calibration_hardware.toml"
 FRICTION = 7.403e-5
 HORIZON = 0.5  # s: short logs keep the suite affordable (5000 samples)
 SEEDS = 20
 
-# True values a log is made with, and the keys fitted from the config's (nominal) values.
-# The hardware effects' keys (Coulomb / Stribeck friction, resonance stiffness and
-# damping, current-sensor noise) join this list as cases of their own once they exist.
-CASES = [
-    pytest.param(
-        ({"plant.inertia_scale": 1.2, "pitch.friction": 3 * FRICTION},
-         ["plant.inertia_scale=0.5:2", "pitch.friction=1e-5:1e-2",
-          "pitch.load_torque.const=0:1:lin"]),
-        id="paper_model",
-    ),  # fmt: skip
-]
+# True values a log is made with (the config's value for a fitted key not named), and
+# the keys fitted from the config's (nominal) values.
+CASES = {
+    "paper_model": (
+        CONFIG, {"plant.inertia_scale": 1.2, "pitch.friction": 3 * FRICTION},
+        ["plant.inertia_scale=0.5:2", "pitch.friction=1e-5:1e-2",
+         "pitch.load_torque.const=0:1:lin"],
+    ),
+    # Coulomb friction with stiction, the two-mass resonance, the FOG model and the
+    # current sensor's noise all on: the measured current is replayed with the Kalman
+    # gain of its noise (docs/logs.md).
+    "hardware": (
+        HW_CONFIG,
+        {"plant.inertia_scale": 1.2, "pitch.friction.viscous": 3 * FRICTION,
+         "pitch.friction.coulomb": 0.0875, "pitch.resonance.stiffness": 0.8 * 9564.0,
+         "pitch.resonance.damping": 1.5 * 0.3653},
+        ["plant.inertia_scale=0.5:2", "pitch.friction.viscous=0:1e-2:lin",
+         "pitch.friction.coulomb=0.01:0.1", "pitch.load_torque.const=0:1:lin",
+         "pitch.resonance.stiffness=1000:50000", "pitch.resonance.damping=0.01:10"],
+    ),
+}  # fmt: skip
+_LOGS = {}
 
 
-def _simulate_log(tmp, truth, seed, suffix=".csv"):
+def _simulate_log(tmp, config, truth, seed, suffix=".csv", extra=()):
     path = tmp / f"log_{seed}{suffix}"
     sets = [f"{k}={v!r}" for k, v in truth.items()]
     sets += [f"sim.seed={seed}", f"sim.horizon={HORIZON}", "metrics.steady_start=0.1"]
-    argv = ["simulate", str(CONFIG), "--out", str(tmp / f"sim_{seed}"), "--log", str(path)]
+    argv = ["simulate", str(config), "--out", str(tmp / f"sim_{seed}"), "--log", str(path),
+            *extra]  # fmt: skip
     for s in sets:
         argv += ["--set", s]
     assert cli.run(argv) == 0
     return path
 
 
-@pytest.fixture(scope="module", params=CASES)
+def _case_logs(name, tmp_path_factory):
+    """Logs of case ``name`` over ``SEEDS`` noise seeds, each its own closed-loop run
+    (made once per module)."""
+    if name not in _LOGS:
+        config, truth, _ = CASES[name]
+        tmp = tmp_path_factory.mktemp(f"fitlogs_{name}")
+        _LOGS[name] = [_simulate_log(tmp, config, truth, seed) for seed in range(SEEDS)]
+    return _LOGS[name]
+
+
+@pytest.fixture(scope="module", params=[
+    "paper_model", pytest.param("hardware", marks=pytest.mark.slow)])  # fmt: skip
 def case(request, tmp_path_factory):
-    """Logs of one case over ``SEEDS`` gyro-noise seeds, each its own closed-loop run."""
-    truth, specs = request.param
-    tmp = tmp_path_factory.mktemp("fitlogs")
-    logs = [_simulate_log(tmp, truth, seed) for seed in range(SEEDS)]
-    return truth, specs, logs, tmp
+    config, truth, specs = CASES[request.param]
+    return config, truth, specs, _case_logs(request.param, tmp_path_factory)
 
 
-def _setup(log, specs, **kw):
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    config, truth, specs = CASES["paper_model"]
+    return config, truth, specs, _case_logs("paper_model", tmp_path_factory)
+
+
+def _setup(log, specs, config=CONFIG, **kw):
     from jaxlos.fit._params import parse_param
 
     overrides = {"sim.horizon": HORIZON, "metrics.steady_start": 0.1}
-    return _run.prepare(log, CONFIG, [parse_param(s) for s in specs], overrides=overrides,
+    return _run.prepare(log, config, [parse_param(s) for s in specs], overrides=overrides,
                         window_s=0.25, **kw)  # fmt: skip
+
+
+def _truth(setup, truth):
+    """Each fitted key's true value: the case's, else the config's (the start)."""
+    return np.array([truth.get(p.key, p.init) for p in setup.problem.fitted])
 
 
 @pytest.fixture(scope="module")
 def seed_fits(case):
     """All seeds' fits from the nominal values in one vmapped call: per seed the fitted
-    values, standard errors and undetermined groups."""
-    truth, specs, logs, _ = case
-    setups = [_setup(log, specs, n_starts=1) for log in logs]
-    prob = setups[0].problem
-    arrays = [s.problem.arrays() for s in setups]
-    batch = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
-    starts = np.stack([s.starts[0] for s in setups])
-    y, r, steps, ok, jac = (np.asarray(a) for a in _problem.solve(prob, starts, logs=batch))
-    out = []
-    for i in range(len(logs)):
-        values = np.asarray(prob.split(y[i])[0])
-        se, _, undetermined, _ = _run.errors(prob, jac[i], r[i], values)
-        out.append((values, se, undetermined, bool(ok[i])))
-    return [p.key for p in prob.fitted], out
+    values, standard errors and undetermined groups; and the true values."""
+    config, truth, specs, logs = case
+    setups = [_setup(log, specs, config, n_starts=1) for log in logs]
+    keys = [p.key for p in setups[0].problem.fitted]
+    return keys, _run.run_logs(setups), _truth(setups[0], truth)
 
 
-def test_fit_recovers_truth(case, seed_fits):
+def test_fit_recovers_truth(seed_fits):
     """From nominal, every fitted value within 5% of its truth or within 2 standard
     errors (seed 0), every seed converged, nothing flagged undetermined."""
-    truth, _, _, _ = case
-    keys, fits = seed_fits
+    keys, fits, true = seed_fits
     values, se, undetermined, _ = fits[0]
     assert all(f[3] for f in fits)
     assert undetermined == []
-    nominal = {"plant.inertia_scale": 1.0, "pitch.friction": FRICTION,
-               "pitch.load_torque.const": 0.35}  # fmt: skip
     for k, key in enumerate(keys):
-        true = truth.get(key, nominal.get(key))
-        err = abs(values[k] - true)
-        assert err <= 0.05 * abs(true) or err <= 2 * se[k], (key, values[k], true, se[k])
+        err = abs(values[k] - true[k])
+        assert err <= 0.05 * abs(true[k]) or err <= 2 * se[k], (key, values[k], true[k], se[k])
 
 
-def test_standard_errors_honest(case, seed_fits):
+def test_standard_errors_honest(seed_fits):
     """Over the noise seeds about 95% of the 2-sigma intervals cover the truth, and the
     standardized errors' mean square is near 1 (neither too wide nor too narrow)."""
-    truth, _, _, _ = case
-    keys, fits = seed_fits
-    nominal = {"pitch.load_torque.const": 0.35}
-    z = np.array([
-        [(v[k] - truth.get(key, nominal.get(key))) / se[k] for k, key in enumerate(keys)]
-        for v, se, _, _ in fits
-    ])  # fmt: skip
+    keys, fits, true = seed_fits
+    z = np.array([(v - true) / se for v, se, _, _ in fits])
     covered = np.mean(np.abs(z) <= 2)
     print(f"2-sigma coverage {covered:.3f} of {z.size}; mean z^2 {np.mean(z**2):.3f}; "
           f"per key {np.mean(np.abs(z) <= 2, axis=0)}")  # fmt: skip
-    # 60 intervals: 95% +- 2.8% (one binomial sd); 85% is 3.5 sd below
-    assert covered >= 0.85, (covered, z)
+    # 60 intervals: 95% +- 2.8% (one binomial sd); 85% is 3.5 sd below; 120: 88% is 3.5 sd
+    assert covered >= (0.85 if z.size <= 60 else 0.88), (covered, z)
     assert 0.4 < np.mean(z**2) < 2.0, np.mean(z**2)
 
 
-def test_product_flagged_not_identifiable(case):
+def test_product_flagged_not_identifiable(paper):
     """n_p and phi enter the replayed mechanics only as the torque constant 1.5 n_p phi:
     fitted together they are named as one undetermined group, and the others not."""
-    _, _, logs, _ = case
+    _, _, _, logs = paper
     setup = _setup(logs[0], ["plant.inertia_scale=0.5:2", "motor.phi=0.02:0.5",
                              "motor.n_p=1:10"], n_starts=1)  # fmt: skip
     r = _run.run(setup)
@@ -125,10 +139,10 @@ def test_product_flagged_not_identifiable(case):
 
 
 @pytest.mark.slow
-def test_command_writes_report_and_a_config_simulate_takes(case, tmp_path):
+def test_command_writes_report_and_a_config_simulate_takes(paper, tmp_path):
     """`jaxlos fit` end to end: report.md/json, traces.png, fitted.toml that `simulate`
     loads with the fitted values, tune.toml that `jaxlos tune` parses."""
-    _, specs, logs, _ = case
+    _, _, specs, logs = paper
     out = tmp_path / "fit"
     argv = ["fit", str(logs[1]), str(CONFIG), "--out", str(out), "--starts", "2",
             "--set", f"sim.horizon={HORIZON}", "--set", "metrics.steady_start=0.1",
@@ -242,11 +256,11 @@ def test_simulate_log_refuses_before_compiling(tmp_path, capsys, compile_log):
     assert len(compile_log) == 0
 
 
-def test_decimated_log_matches_the_full_rate_one(case, tmp_path):
+def test_decimated_log_matches_the_full_rate_one(paper, tmp_path):
     """`simulate --log-every 4` keeps every 4th sample of the full-rate log of the same
     run, and the fit then takes 4 RK4 steps per log sample (the same compiled simulate
     as the case's logs: only the seed differs)."""
-    truth, _, logs, _ = case
+    _, truth, _, logs = paper
     path = tmp_path / "dec.npz"
     argv = ["simulate", str(CONFIG), "--out", str(tmp_path / "sim"), "--log", str(path),
             "--log-every", "4", "--set", f"sim.horizon={HORIZON}",
@@ -260,3 +274,67 @@ def test_decimated_log_matches_the_full_rate_one(case, tmp_path):
         np.testing.assert_allclose(dec.columns[k], v[::4], rtol=1e-10, atol=1e-12)
     setup = _setup(path, ["plant.inertia_scale=0.5:2"])
     assert setup.problem.data.substeps == 4 and len(setup.problem.data.t) == len(full) // 4
+
+
+def test_yaw_log_fitted_with_the_pitch_held(tmp_path):
+    """A yaw-axis log of a two-axis run (pitch loop holding its joint still, base still)
+    fitted on the yaw axis alone, the pitch joint held: the yaw inertia, friction and load
+    recovered; the axis named on the command line (the CSV names none)."""
+    import tomli_w
+
+    from jaxlos import _config
+
+    table = _config.read_toml(CONFIG)
+    table["name"] = "calibration_yaw"
+    table["sim"]["mode"] = "two_axis"
+    table["yaw"] = dict(controller="sosmc_ftdo", reference_deg_s=table["pitch"]["reference_deg_s"],
+                        load_torque={"const": 0.2})  # fmt: skip
+    table["pitch"] = dict(controller="sosmc_ftdo", reference_deg_s={"const": 0.0})
+    config = tmp_path / "yaw.toml"
+    config.write_text(tomli_w.dumps(table))
+    truth = {"plant.inertia_scale": 1.2, "yaw.friction": 3 * FRICTION}
+    log = _simulate_log(tmp_path, config, truth, 0, extra=["--log-axis", "yaw"])
+    text = log.read_text().splitlines()
+    log.write_text("\n".join(line for line in text if not line.startswith("#")) + "\n")
+    with pytest.raises(_run._config.ConfigError, match="axis"):
+        _setup(log, ["plant.inertia_scale=0.5:2"], config)
+    specs = ["plant.inertia_scale=0.5:2", "yaw.friction=1e-5:1e-2", "yaw.load_torque.const=0:1:lin"]
+    setup = _setup(log, specs, config, axis="yaw")
+    r = _run.run(setup)
+    true = _truth(setup, truth)
+    assert r.undetermined == []
+    for k, p in enumerate(setup.problem.fitted):
+        err = abs(r.values[k] - true[k])
+        assert err <= 0.05 * true[k] or err <= 2 * r.se[k], (p.key, r.values[k], true[k], r.se[k])
+    assert r.rms_fit < 0.02  # the gyro noise (0.01 deg/s) and no model error beyond it
+
+
+def test_voltage_replay_fits_resistance_and_inductance(tmp_path):
+    """`--replay voltage`: the logged dq voltages drive motor and mechanics, the gyro and
+    the (noisy) measured currents are matched, so Rs, L and phi are fitted beside the
+    mechanics; the weighted residual's s is the noise's 1."""
+    truth = {"plant.inertia_scale": 1.2, "motor.Rs": 1.7, "motor.L": 0.0045}
+    noise = "pitch.current_sensor.noise_std=0.01"
+    log = _simulate_log(tmp_path, CONFIG, truth, 0, extra=["--set", noise])
+    out = tmp_path / "fit"
+    argv = ["fit", str(log), str(CONFIG), "--replay", "voltage", "--out", str(out),
+            "--set", f"sim.horizon={HORIZON}", "--set", "metrics.steady_start=0.1",
+            "--set", noise, "--window-s", "0.25"]  # fmt: skip
+    for s in ["plant.inertia_scale=0.5:2", "pitch.load_torque.const=0:1:lin",
+              "motor.Rs=0.5:5", "motor.L=0.001:0.02", "motor.phi=0.02:0.5"]:  # fmt: skip
+        argv += ["--param", s]
+    assert cli.run(argv) == 0
+    import json
+
+    d = json.loads((out / "report.json").read_text())
+    assert d["undetermined"] == [] and d["replayed_current"] == "voltage"
+    true = dict(truth, **{"pitch.load_torque.const": 0.35, "motor.phi": 0.0931})
+    for p in d["params"]:
+        err = abs(p["value"] - true[p["key"]])
+        assert err <= 0.05 * true[p["key"]] or err <= 2 * p["se"], p
+        assert err <= 3 * p["se"], p  # the errors' size is what the standard errors say
+    assert 0.9 < d["residual_sigma_deg_s"] < 1.1
+    # the voltage replay holds a voltage over one current-loop period: a decimated log or
+    # one without noise figures is refused, naming the column
+    with pytest.raises(_run._config.ConfigError, match="iq_a"):
+        _setup(log, ["motor.Rs=0.5:5"], current="voltage")

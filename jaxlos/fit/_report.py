@@ -25,15 +25,29 @@ def summary(r: FitResult) -> dict:
             at_bound=bool(np.isclose(v, p.lower, rtol=1e-6) or np.isclose(v, p.upper, rtol=1e-6)),
         ))  # fmt: skip
     keys = [p.key for p in prob.fitted]
+    data = prob.data
+    if data.voltage:
+        formulation = (f"replay of the logged dq voltages into the {data.axis} axis' motor "
+                       "and mechanics, gyro and currents matched (each over its noise std: "
+                       + ", ".join(f"{v:.3g}" for v in data.sigma) + " deg/s, A, A), "
+                       "multiple shooting over windows")  # fmt: skip
+    else:
+        formulation = (f"replay of the logged current ({data.current}) into the {data.axis} "
+                       "axis' mechanics, multiple shooting over windows")  # fmt: skip
+    if data.gain:
+        formulation += (f", the rate corrected by the Kalman gain {data.gain:.3g} of the "
+                        "current sensor's noise")  # fmt: skip
+    _, rates, fast = prob.split(r.y)
     return dict(
         log=s.log.source, config=str(s.config), axis=s.log.axis,
-        formulation="current replay into the mechanics, multiple shooting over windows",
+        formulation=formulation, replayed_current=data.current, kalman_gain=data.gain,
         samples=len(s.log), sample_period_s=s.log.dt, windows=prob.n_windows,
         params=params, correlation=dict(keys=keys, matrix=r.corr.tolist()),
         undetermined=r.undetermined, residual_sigma_deg_s=r.sigma,
         residual_rms_start_deg_s=r.rms_start, residual_rms_fit_deg_s=r.rms_fit,
         starts=r.starts, best_start=r.best,
-        window_rates_deg_s=[float(x) for x in r.y[len(keys):]], timing=r.timing,
+        window_rates_deg_s=[float(x) for x in rates],
+        first_window_fast_states=[float(x) for x in fast], timing=r.timing,
     )  # fmt: skip
 
 

@@ -49,8 +49,11 @@ class FitResult:
 
 
 def prepare(log_path, config_path, specs, axis=None, window_s=0.5, n_starts=1,
-            overrides=None, seed=0, max_steps=100) -> Setup:  # fmt: skip
-    """Read and check everything (`ConfigError` naming the file and the key or column)."""
+            overrides=None, seed=0, max_steps=100, current="iq_a",
+            kalman=True) -> Setup:  # fmt: skip
+    """Read and check everything (`ConfigError` naming the file and the key or column).
+    ``current``: the replayed current column; ``kalman``: the rate corrected by the
+    current sensor's Kalman gain (`_problem.rate_gain`)."""
     config_path = Path(config_path)
     table = _config.read_toml(config_path)
     if overrides:
@@ -74,7 +77,7 @@ def prepare(log_path, config_path, specs, axis=None, window_s=0.5, n_starts=1,
     if float(log.t[0]) < -1e-12:
         raise _config.ConfigError(log.source, "t", "times from 0 s (the config's signals "
                                   "start there)", float(log.t[0]))  # fmt: skip
-    data = _problem.data_from_log(log, params, decimation, window_s)
+    data = _problem.data_from_log(log, params, decimation, window_s, current, kalman)
     problem = _problem.Problem(params, tuple(fitted), tuple(maps), data)
     y0 = problem.start([p.init for p in fitted])
     rng = np.random.default_rng(seed)
@@ -127,6 +130,7 @@ def run(setup: Setup) -> FitResult:
     xs = jax.tree_util.tree_map(jnp.asarray, prob.arrays())
     start_sim = np.asarray(jax.jit(prob.simulate)(jnp.asarray(setup.starts[0]), xs))
     gyro = prob.data.gyro
+    gyro_res = prob.gyro_residual(res)
     starts = [
         dict(cost=float(cost[i]), steps=int(steps[i]), converged=bool(ok[i]),
              inside_bounds=bool(inside[i]),
@@ -136,17 +140,39 @@ def run(setup: Setup) -> FitResult:
     return FitResult(
         setup=setup, values=values, se=se, corr=corr_z, undetermined=undetermined,
         sigma=float(np.sqrt(sigma2)), rms_start=float(np.sqrt(np.mean((start_sim - gyro) ** 2))),
-        rms_fit=float(np.sqrt(np.mean(res**2))), starts=starts, best=best, y=y[best],
-        simulated=res + gyro, simulated_start=start_sim, timing=dict(solve_s=wall),
+        rms_fit=float(np.sqrt(np.mean(gyro_res**2))), starts=starts, best=best, y=y[best],
+        simulated=gyro_res + gyro, simulated_start=start_sim, timing=dict(solve_s=wall),
     )  # fmt: skip
+
+
+def run_logs(setups) -> list:
+    """Fits of several logs of the same shape (times, windows) to one problem, each from
+    its first start, in one vmapped call: per log ``(values, se, undetermined, ok)``.
+    For checks over noise seeds."""
+    import jax.numpy as jnp
+
+    prob = setups[0].problem
+    arrays = [s.problem.arrays() for s in setups]
+    batch = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
+    starts = np.stack([s.starts[0] for s in setups])
+    y, r, _, ok, jac = (np.asarray(a) for a in _problem.solve(prob, starts, logs=batch))
+    out = []
+    for i in range(len(setups)):
+        values = np.asarray(prob.split(jnp.asarray(y[i]))[0])
+        se, _, undetermined, _ = errors(prob, jac[i], r[i], values)
+        out.append((values, se, undetermined, bool(ok[i])))
+    return out
 
 
 def errors(problem, J, res, values):
     """``(se, corr, undetermined, s^2)`` of the fitted config values at a solution: its
     Jacobian ``J`` (coordinates), residuals ``res`` and values."""
     n, m = J.shape
-    sigma2 = float(res @ res) / max(n - m, 1)
     keys = [q.key for q in problem.fitted]
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(res))):  # a start that diverged
+        nan = np.full(len(keys), np.nan)
+        return nan, np.full((len(keys), len(keys)), np.nan), [], float("nan")
+    sigma2 = float(res @ res) / max(n - m, 1)
     se_z, corr, undetermined = statistics(J, sigma2, len(keys), keys)
     return se_z * _params.value_slopes(problem.fitted, values), corr, undetermined, sigma2
 

@@ -18,6 +18,7 @@ def cmd_fit(args):
     setup = _run.prepare(
         args.log, config, specs, axis=args.axis, window_s=args.window_s, n_starts=args.starts,
         overrides=parse_set(args.set), seed=args.seed, max_steps=args.max_steps,
+        current="voltage" if args.replay == "voltage" else "iq_a",
     )  # fmt: skip
     name = Path(args.log).stem
     out = Path(args.out or f"runs/fit/{name}")
@@ -48,6 +49,10 @@ def register(sub):
         "default log for positive bounds), e.g. plant.inertia_scale=0.5:2; repeat per key",
     )  # fmt: skip
     p.add_argument("--axis", help="the logged axis, where the file does not name it")
+    p.add_argument("--replay", choices=("current", "voltage"), default="current",
+                   help="what drives the model: the logged q current into the mechanics, or "
+                   "the logged dq voltages into motor and mechanics (fits Rs, L, phi; "
+                   "matches the currents too; needs the log at the current-loop rate)")  # fmt: skip
     p.add_argument("--window-s", type=float, default=0.5,
                    help="multiple-shooting window: the rate restarts (fitted) every this many "
                    "seconds; 0: one window")  # fmt: skip
