@@ -10,9 +10,12 @@ sample. The rate is restarted at the start of each window (multiple shooting: ea
 window's initial joint rate is fitted with the rest), so errors in the replayed torque
 cannot build up over the whole log.
 
-The residual runs the same `_plant.mechanics` as the simulator, on the same `Params`
-pytree, so any parameter of the mechanics (inertia, friction, loads, unbalance) is
-fitted through its config key without code of its own here.
+The residual runs the same `_plant` functions as the simulator (the axis' mechanics with
+the other joint prescribed or held, the resonance's rotor, the gyro's low-pass), on the
+same `Params` pytree, so any parameter of them (inertia, friction, loads, unbalance,
+resonance) is fitted through its config key without code of its own here. A current
+sensor's noise in the replayed current is an input error, handled by a Kalman gain on
+the rate (`rate_gain`). The voltage replay drives the motor model too (`Data.voltage`).
 """
 
 import dataclasses
@@ -124,9 +127,7 @@ def _voltage_checks(log: Log, params):
         raise ConfigError(log.source, "t", f"samples at the current-loop period "
                           f"({float(params.sim.dt):g} s) for the voltage replay (the voltage "
                           f"changes every period)", f"spacing {log.dt:.6g} s")  # fmt: skip
-    axis = params.axis(log.axis)
-    c = axis.hardware.current_sensor
-    var_i = float(c.noise_std) ** 2 * c.noisy + float(c.lsb) ** 2 / 12 * c.quantized
+    var_i = _current_variance(params, log.axis)
     gyro = _gyro_variance(params, log.axis)
     if var_i <= 0 or gyro <= 0:
         raise ConfigError(
@@ -136,6 +137,12 @@ def _voltage_checks(log: Log, params):
             "noise.gyro_std_deg_s or a gyro table)",
         )  # fmt: skip
     return (float(np.sqrt(gyro)), float(np.sqrt(var_i)), float(np.sqrt(var_i)))
+
+
+def _current_variance(params, name):
+    """The current sensor's error variance per sample, A^2: noise and quantization."""
+    c = params.axis(name).hardware.current_sensor
+    return float(c.noise_std) ** 2 * c.noisy + float(c.lsb) ** 2 / 12 * c.quantized
 
 
 def _gyro_variance(params, name):
@@ -158,8 +165,8 @@ def rate_gain(params, name: str, dt: float, current="iq_a") -> float:
     c = axis.hardware.current_sensor
     if current != "iq_a" or not c.on:
         return 0.0
-    var_i = float(c.noise_std) ** 2 * c.noisy + float(c.lsb) ** 2 / 12 * c.quantized
-    J = float(_params_nominal_inertia(params, name))
+    var_i = _current_variance(params, name)
+    J = float(_body_inertia(params, name))
     if axis.hardware.resonance.on:
         J += float(axis.hardware.resonance.rotor_inertia)
     kt = 1.5 * float(axis.motor.n_p) * float(axis.motor.phi)
@@ -171,7 +178,7 @@ def rate_gain(params, name: str, dt: float, current="iq_a") -> float:
     return float(prior / (prior + r))
 
 
-def _params_nominal_inertia(params, name):
+def _body_inertia(params, name):
     """The axis' true body inertia at zero joint angles (what its motor turns)."""
     J_A, J_K = np.asarray(params.plant.J_A), np.asarray(params.plant.J_K)
     return J_A[1, 1] if name == "pitch" else J_K[2, 2] + J_A[2, 2]
