@@ -338,3 +338,14 @@ def test_voltage_replay_fits_resistance_and_inductance(tmp_path):
     # one without noise figures is refused, naming the column
     with pytest.raises(_run._config.ConfigError, match="iq_a"):
         _setup(log, ["motor.Rs=0.5:5"], current="voltage")
+
+
+@pytest.mark.slow
+def test_log_holds_the_current_sensors_reading(tmp_path_factory):
+    """`simulate --log` writes the current as the config's sensor reports it (12-bit
+    quantized, noisy), as a drive logs it, and the voltages the loop applied."""
+    log = _log.read_log(_case_logs("hardware", tmp_path_factory)[0])
+    iq, lsb = log.columns["iq_a"], 0.0049
+    np.testing.assert_allclose(iq / lsb, np.round(iq / lsb), atol=1e-6)
+    uq = log.columns["uq_v"]
+    assert np.ptp(uq) > 1.0 and np.all(np.abs(uq) <= 200 / np.sqrt(3) + 1e-9)  # Udc / sqrt 3

@@ -147,7 +147,7 @@ def figure(r: FitResult, path):
     b.axhline(0, color="k", lw=0.5)
     b.set_ylabel("residual, fitted\n(sim - log, deg/s)")
     c.plot(t, data.iq, color="tab:green", lw=0.8)
-    c.set_ylabel("replayed iq (A)")
+    c.set_ylabel("logged iq (A)" if data.voltage else "replayed iq (A)")
     c.set_xlabel("time (s)")
     for ax in (a, b, c):
         for s in data.starts[1:]:
