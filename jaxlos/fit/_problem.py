@@ -242,9 +242,14 @@ class Layout:
         return 2 * self.two_mass + 2 * self.filtered + 2 * self.voltage
 
     @property
+    def iy(self):
+        """Index of the gyro filter's output in the state (its rate follows)."""
+        return 2 + 2 * self.two_mass
+
+    @property
     def ic(self):
         """Index of i_d in the state (i_q follows)."""
-        return 2 + 2 * self.two_mass + 2 * self.filtered
+        return self.iy + 2 * self.filtered
 
     @property
     def n(self):
@@ -253,8 +258,7 @@ class Layout:
     def rigid(self):
         """Indices moved together when the rate is reset or corrected: a rate offset of
         the whole axis (rotor and gyro output with it)."""
-        return [1] + ([3] if self.two_mass else []) + ([2 + 2 * self.two_mass]
-                                                       if self.filtered else [])  # fmt: skip
+        return [1] + [3] * self.two_mass + [self.iy] * self.filtered
 
     def plant_state(self, params, s, iq):
         """The `PlantState` (`unstack` form) of the replayed state ``s`` and current ``iq``,
@@ -267,7 +271,7 @@ class Layout:
             fields.update(twist=per(s[2] if self.two_mass else z),
                           rotor_rate=per(s[3] if self.two_mass else z))  # fmt: skip
         if self.any_filtered:
-            j = 2 + 2 * self.two_mass
+            j = self.iy
             fields.update(gyro=per(s[j] if self.filtered else z),
                           gyro_rate=per(s[j + 1] if self.filtered else z))  # fmt: skip
         return _plant.PlantState(**fields)
@@ -287,12 +291,13 @@ class Layout:
 
 
 def replay(params, data: Data, rate0, fast, xs: dict):
-    """Simulated gyro rate (deg/s) at every log sample: the logged axis driven by the
-    logged current (linear between samples), the rate set to ``rate0[w]`` (joint rate,
-    deg/s) at window ``w``'s first sample, the resonance's and gyro filter's states
-    (`Layout.n_fast`) at ``fast`` at the log's first. The rate is sampled before the
-    step, as the loop's gyro; then, with a Kalman gain, moved towards the logged gyro.
-    ``xs``: `inputs` of ``data``, and ``gyro`` where the gain is not 0."""
+    """The simulated outputs at every log sample, ``(n, outputs)`` (`Data.measured`: the
+    gyro rate in deg/s; with the voltage replay the currents i_q, i_d too): the logged
+    axis driven by the logged current (linear between samples) or voltages (held), the
+    rate set to ``rate0[w]`` (joint rate, deg/s) at window ``w``'s first sample, the
+    fast states (`Layout.n_fast`) at ``fast`` at the log's first. The outputs are sampled
+    before the step, as the loop's gyro; then, with a Kalman gain, the state is moved
+    towards the logged gyro. ``xs``: `Problem.arrays` of ``data``."""
     params = loop_params(params)
     lay = data.layout
     name, k = lay.name, lay.k
@@ -307,7 +312,7 @@ def replay(params, data: Data, rate0, fast, xs: dict):
     rigid[lay.rigid()] = 1.0
     rigid = jnp.asarray(rigid, rate0.dtype)
     scale = 1.0 + hw.gyro.scale_error  # 0 where the axis has no gyro table
-    iy = 2 + 2 * lay.two_mass
+    iy = lay.iy
 
     def sample(s, x):
         t, iq0, iq1, b0, b1, r, logged, u = x
