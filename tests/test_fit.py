@@ -276,30 +276,49 @@ def test_decimated_log_matches_the_full_rate_one(paper, tmp_path):
     assert setup.problem.data.substeps == 4 and len(setup.problem.data.t) == len(full) // 4
 
 
-def test_yaw_log_fitted_with_the_pitch_held(tmp_path):
-    """A yaw-axis log of a two-axis run (pitch loop holding its joint still, base still)
-    fitted on the yaw axis alone, the pitch joint held: the yaw inertia, friction and load
-    recovered; the axis named on the command line (the CSV names none)."""
+@pytest.fixture(scope="module")
+def two_axis(tmp_path_factory):
+    """A two-axis identification config (both axes able to track calibration.toml's two
+    sines, base still) and a log of each axis from a run where only that axis moves (the
+    other's sines at 0: its loop holds its joint still), one compiled loop for both."""
     import tomli_w
 
     from jaxlos import _config
 
+    tmp = tmp_path_factory.mktemp("two_axis")
     table = _config.read_toml(CONFIG)
-    table["name"] = "calibration_yaw"
+    table["name"] = "calibration_two_axis"
     table["sim"]["mode"] = "two_axis"
-    table["yaw"] = dict(controller="sosmc_ftdo", reference_deg_s=table["pitch"]["reference_deg_s"],
-                        load_torque={"const": 0.2})  # fmt: skip
-    table["pitch"] = dict(controller="sosmc_ftdo", reference_deg_s={"const": 0.0})
-    config = tmp_path / "yaw.toml"
+    ref = table["pitch"]["reference_deg_s"]
+    table["yaw"] = dict(controller="sosmc_ftdo", reference_deg_s=ref, load_torque={"const": 0.2})
+    config = tmp / "two_axis.toml"
     config.write_text(tomli_w.dumps(table))
-    truth = {"plant.inertia_scale": 1.2, "yaw.friction": 3 * FRICTION}
-    log = _simulate_log(tmp_path, config, truth, 0, extra=["--log-axis", "yaw"])
-    text = log.read_text().splitlines()
-    log.write_text("\n".join(line for line in text if not line.startswith("#")) + "\n")
+    truth = {"plant.inertia_scale": 1.2, "yaw.friction": 3 * FRICTION,
+             "pitch.friction": 3 * FRICTION}  # fmt: skip
+    logs = {}
+    for axis, other in (("yaw", "pitch"), ("pitch", "yaw")):
+        still = [a for i in (0, 1) for a in ("--set", f"{other}.reference_deg_s.sines.{i}.amp=0")]
+        out = tmp / axis
+        out.mkdir()
+        log = _simulate_log(out, config, truth, 0, extra=["--log-axis", axis, *still])
+        # the axis left for the command line to name
+        text = log.read_text().splitlines()
+        log.write_text("\n".join(line for line in text if not line.startswith("#")) + "\n")
+        logs[axis] = log
+    return config, truth, logs
+
+
+@pytest.mark.parametrize("axis", ["yaw", "pitch"])
+def test_one_axis_of_a_two_axis_config_fitted_with_the_other_held(two_axis, axis):
+    """Each axis' log of a two-axis run fitted on that axis alone, the other joint held:
+    inertia, the axis' friction and load recovered; the axis named on the command line
+    (the CSV names none)."""
+    config, truth, logs = two_axis
     with pytest.raises(_run._config.ConfigError, match="axis"):
-        _setup(log, ["plant.inertia_scale=0.5:2"], config)
-    specs = ["plant.inertia_scale=0.5:2", "yaw.friction=1e-5:1e-2", "yaw.load_torque.const=0:1:lin"]
-    setup = _setup(log, specs, config, axis="yaw")
+        _setup(logs[axis], ["plant.inertia_scale=0.5:2"], config)
+    specs = ["plant.inertia_scale=0.5:2", f"{axis}.friction=1e-5:1e-2",
+             f"{axis}.load_torque.const=0:1:lin"]  # fmt: skip
+    setup = _setup(logs[axis], specs, config, axis=axis)
     r = _run.run(setup)
     true = _truth(setup, truth)
     assert r.undetermined == []
