@@ -73,8 +73,10 @@ def markdown(d: dict) -> str:
             f"| {p['key']} | {p['start']:.6g} | {p['value']:.6g} | {_g(p['se'])} | {rel} | "
             f"[{p['lower']:g}, {p['upper']:g}] | {p['scale']} | {note} |"
         )
+    white = ("the residuals are the Kalman filter's innovations, white" if d["kalman_gain"]
+             else "white-noise residuals assumed")  # fmt: skip
     lines.append("\nStandard errors: `cov = s^2 (J^T J)^-1` at the fit (the windows' initial "
-                 "rates fitted too), white-noise residuals assumed.\n")  # fmt: skip
+                 f"rates and first states fitted too); {white}.\n")  # fmt: skip
     if d["undetermined"]:
         lines.append("**Not determined by this log** (J^T J near-singular along these keys; "
                      "fix all but one of each group, or log a run that moves them apart):\n")
