@@ -395,7 +395,7 @@ def _simulate(
             return jax.lax.scan(sample, carry, inputs)
         return jax.lax.scan(metrics_only, carry, inputs)[0], None
 
-    carry = (init_state(params), init_metrics(params))
+    carry = _batched_like(sim.dt, (init_state(params), init_metrics(params)))
     if trace_every is None:
         size = _block_size(sim.n_rate, checkpoint, window)
         n_blocks, rest = divmod(sim.n_rate, size)
@@ -424,6 +424,15 @@ def _simulate(
         )
     state, accs = carry
     return SimResult(finalize_metrics(params, accs), traces, state)
+
+
+def _batched_like(ref, tree):
+    """``tree`` as it is, but batched wherever ``ref`` is (under `jax.vmap`). vmap's rule
+    for a scan traces the loop body again each time it finds another carry batched; a
+    carry that starts batched is found so on the first pass (the loop lowers about twice
+    as fast, nested scans more)."""
+    keep = jnp.logical_or(ref == ref, True)
+    return jax.tree_util.tree_map(lambda x: jnp.where(keep, x, x), tree)
 
 
 _STATIC = ("trace_every", "checkpoint", "window")

@@ -111,12 +111,25 @@ def _compile_all(runs) -> dict:
         workers = max(1, min(len(todo), len(os.sched_getaffinity(0))))
         with ThreadPoolExecutor(workers) as pool:
             futures = {
-                key: pool.submit(simulate_batch.lower(params, trace_every=every).compile)
+                key: pool.submit(simulate_batch.lower(params, trace_every=every).compile,
+                                 _compiler_options(params))
                 for key, (params, every) in todo.items()
             }  # fmt: skip
             for key, future in futures.items():
                 _EXECUTABLES[key] = future.result()
     return {key: _EXECUTABLES[key] for key in map(lambda r: _signature(*r), runs)}
+
+
+# A report kernel runs once, and the held-out and stress sets are small: below this many
+# variant-steps (current-loop periods) XLA's backend optimisations cost more compile time
+# than they save run time (benchmarks/README.md, Tuning), so such kernels skip them.
+UNOPTIMIZED_BELOW = 1e7
+
+
+def _compiler_options(params) -> dict | None:
+    sim = params.sim
+    steps = sim.dt.shape[0] * sim.n_rate * sim.n_current * sim.substeps
+    return {"xla_backend_optimization_level": 0} if steps < UNOPTIMIZED_BELOW else None
 
 
 def _trace_every(n_rate: int, points: int = 2000) -> int:
