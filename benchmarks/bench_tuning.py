@@ -10,7 +10,9 @@ shortest method's mean optimisation wall-clock, optimisation wall-clock, compile
 job, variant-steps), the means, and the method with the lowest mean held-out at equal
 wall-clock. A result's held-out cost over time is the held-out objective of its
 best-so-far gains by the exact training objective (scored afterwards, in one batched
-call). Methods: ``grad`` (the job as shipped), ``grad_xK`` (K Adam chains side by side
+call). Methods: ``grad`` (the job as shipped), ``grad_point`` / ``grad_mean`` /
+``grad_initial`` (``[smoothing] follow``: widths from each new best point, averaged
+with the widths before, or the initial gains' throughout), ``grad_xK`` (K Adam chains side by side
 from the screen's best), ``grad_full`` (full-horizon tangents), ``homotopy`` and
 ``homotopy_xK`` (widths from 1x down to 0.03x their RMS over the run), ``zeroth``
 (zeroth-order estimates of the exact objective, same Adam), ``alpha`` and ``alpha_xK``
@@ -80,6 +82,9 @@ def _variant(job, name):
         return replace(job, cmaes=replace(job.cmaes, generations=int(name[7:]))), "cmaes"
     if name == "grad":
         return job, "grad"
+    for rule in ("initial", "mean", "point"):  # how the widths follow the gains
+        if name == f"grad_{rule}":
+            return replace(job, smoothing=replace(job.smoothing, follow=rule)), "grad"
     if name.startswith("homotopy"):  # widths from 1x down to 0.03x their RMS over the run
         job = replace(job, smoothing=replace(job.smoothing, factors=(1.0, 0.03)))
         return _variant(job, "grad" + name[len("homotopy") :])
@@ -137,6 +142,8 @@ def run_methods(job_path, out, methods, seeds):
                 compile_s=result.compile_s, total_s=time.perf_counter() - t0,
                 variant_steps=result.variant_steps, curve=heldout_curve(problem, result),
                 estimator=getattr(result, "estimator", None), **_mix(result.history),
+                train_exact=result.exact_final,
+                checks=[dict(where=c["where"], cosine=c["cosine"]) for c in result.checks],
             ))  # fmt: skip
             print(f"{m} seed {seed}: held-out {obj['initial']:.4g} -> {obj['tuned']:.4g}, "
                   f"optimisation {result.elapsed_s:.1f} s, compile {result.compile_s:.1f} s, "
@@ -256,6 +263,18 @@ def markdown(s) -> str:
         if per:
             cells = "; ".join(f"{m} " + " / ".join(f"{x:.2f}" for x in xs) for m, xs in per.items())
             lines += ["", f"{what[0].upper() + what[1:]}, per seed: {cells}."]
+    checked = [(m, r) for m, v in s["methods"].items() for r in v["runs"] if r.get("checks")]
+    if checked:  # the gradient check along each run (`tuning._check`)
+        lines += ["", "Gradient check along the runs: cosine with the exact model's central "
+                  "difference at h = " + " / ".join(checked[0][1]["checks"][0]["cosine"])
+                  + " (log-gain units), per checked point:", "",
+                  "| method | seed | estimator | " + " | ".join(
+                      c["where"] for c in checked[0][1]["checks"]) + " |",
+                  "|---|---|---|" + "---|" * len(checked[0][1]["checks"])]  # fmt: skip
+        for m, r in checked:
+            cells = " | ".join(" / ".join(f"{x:+.2f}" for x in c["cosine"].values())
+                               for c in r["checks"])  # fmt: skip
+            lines.append(f"| {m} | {r['seed']} | {r['estimator']} | {cells} |")
     lines += ["", f"Lowest mean held-out at equal wall-clock: **{s['best_at_equal_wall_clock']}**."]
     return "\n".join(lines) + "\n" + _memory_markdown(s)
 

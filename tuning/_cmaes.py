@@ -20,7 +20,16 @@ import numpy as np
 from jaxlos import ConfigError
 
 from . import _checkpoint
-from ._runner import Clock, Result, finish, initial_scores, progress_bar, screen
+from ._runner import (
+    Clock,
+    Result,
+    finish,
+    follow_widths,
+    initial_scores,
+    progress_bar,
+    restore_widths,
+    screen,
+)
 
 
 class _Normal:
@@ -102,14 +111,15 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
     saved = _checkpoint.load(out, job, "cmaes", checkpoint_shapes(problem)) if resume else None
     es = None if saved is None else _load_strategy(out, saved[1])  # refused before compiling
 
-    exact0 = initial_scores(ev, theta0, pad_to=job.cmaes.population)  # the generations' kernel
-    state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
-                 variant_steps=0, compile_s=0.0, screen=None)  # fmt: skip
+    state = dict(step=0, history=[], skipped=[], best=None, best_step=0, elapsed=0.0,
+                 variant_steps=0, compile_s=0.0, screen=None, widths=[])  # fmt: skip
+    exact0 = initial_scores(ev, theta0, job.cmaes.population, state)  # the generations' kernel
+    state["best"] = exact0
     best_theta = np.asarray(theta0)
     clock = Clock(ev)
     mean0 = theta0
     if saved is None and job.cmaes.start == "screen" and job.optimizer.screen > 1:
-        starts, scores, state["screen"] = screen(ev, 1)
+        starts, scores, state["screen"] = screen(ev, 1, state)
         state["screen"]["elapsed_s"] = clock.tick()
         mean0 = starts[0]
         if scores[0] < state["best"]:
@@ -121,6 +131,7 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
         state.update({k: meta.get(k, v) for k, v in state.items()})
         best_theta = arrays["best_theta"]
         ev.variant_steps = state["variant_steps"]
+        restore_widths(ev, state)
     compile_before = state["compile_s"]  # compile time of the runs before a resume
     clock = Clock(ev, state["elapsed"] + clock.tick())
     gens = job.cmaes.generations
@@ -135,7 +146,8 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
             injected = _inject_gradient(es, ev, tuned, problem.dtype, width)
         asked = np.asarray(es.ask())
         population = tuned.project(jnp.asarray(asked, problem.dtype))
-        fitness = ev.objective_of(ev.population_values(population, eps))
+        values, sites = ev.population(population, eps)
+        fitness = ev.objective_of(values)
         finite = np.isfinite(fitness)
         if not finite.all():
             state["skipped"].append(k + 1)
@@ -149,6 +161,7 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
         if eps == 0 and finite.any() and gen_best < state["best"]:
             state["best"], state["best_step"] = gen_best, k + 1
             best_theta = np.asarray(population[i])
+            follow_widths(ev, sites, i, state, k + 1)  # those of the injected gradient
         mean_loss = float(np.mean(fitness[finite])) if finite.any() else float("nan")
         exact = state["best"] if eps == 0 else ""
         row = dict(step=k + 1, loss=gen_best, mean_loss=mean_loss, sigma=float(es.sigma),

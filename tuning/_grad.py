@@ -197,6 +197,17 @@ class Evaluator:
             out.append(w)
         return out
 
+    def widths_of(self, by_scenario: dict) -> list:
+        """Unit widths per group from ``scenario -> site -> width`` (`widths_by_scenario`)."""
+        out = []
+        for group in self.vset.groups:
+            w = {k: np.zeros(group.size) for k in SITES}
+            for name, (start, stop) in zip(group.scenarios, group.slices):
+                for k in SITES:
+                    w[k][start:stop] = by_scenario[name][k]
+            out.append(w)
+        return out
+
     def widths_by_scenario(self) -> dict:
         """``scenario -> site -> unit width`` (the widths this evaluator smooths with)."""
         out = {}

@@ -25,6 +25,7 @@ DEFAULT_JOB = CONFIGS / "tune_default.toml"
 AGGREGATES = ("mean", "cvar", "smooth_max")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
+FOLLOW = ("point", "mean", "initial")  # [smoothing] follow: how the RMS widths move
 MAX_FACTOR = 10.0  # largest homotopy factor: widths of ten times a site's steady RMS
 # Metrics an objective may weigh: everything but the divergence flag. Settling and
 # observer-convergence times are piecewise constant in the gains (zero gradient); they
@@ -77,6 +78,10 @@ class Smoothing:
 
     factors: tuple  # homotopy knots, spread evenly over the steps (geometric in between)
     widths: dict | None = None
+    # The RMS widths after an exact-model evaluation that finds a new best point: that
+    # point's site RMS ("point"), its geometric mean with the widths before ("mean"), or
+    # the initial gains' throughout ("initial").
+    follow: str = "point"
 
     def factor(self, step: int, steps: int) -> float:
         """Homotopy factor at optimizer step ``step`` of ``steps``."""
@@ -439,8 +444,9 @@ def _smoothing(root: _Reader) -> Smoothing:
     else:
         raise s.error("widths", '"rms" or a table of per-site widths (' + ", ".join(SITES) + ")",
                       widths)  # fmt: skip
+    follow = s.string("follow", "point", FOLLOW)
     s.done()
-    return Smoothing(tuple(float(v) for v in items), widths)
+    return Smoothing(tuple(float(v) for v in items), widths, follow)
 
 
 def _optimizer(root: _Reader) -> Optimizer:

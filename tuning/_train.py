@@ -16,7 +16,16 @@ import numpy as np
 import optax
 
 from . import _checkpoint
-from ._runner import Clock, Result, finish, initial_scores, progress_bar, screen
+from ._runner import (
+    Clock,
+    Result,
+    finish,
+    follow_widths,
+    initial_scores,
+    progress_bar,
+    restore_widths,
+    screen,
+)
 
 
 def make_optimizer(job) -> optax.GradientTransformation:
@@ -110,13 +119,14 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
     theta0 = tuned.init_theta()
     saved = _checkpoint.load(out, job, "grad", checkpoint_shapes(problem)) if resume else None
 
-    exact0 = initial_scores(ev, theta0, pad_to=job.optimizer.screen)  # the screen's kernel
+    state = dict(step=0, history=[], skipped=[], best=None, best_step=0, elapsed=0.0,
+                 variant_steps=0, compile_s=0.0, screen=None, restarts=[], checks=[],
+                 estimator="first", chain_best=None, widths=[])  # fmt: skip
+    exact0 = initial_scores(ev, theta0, job.optimizer.screen, state)  # the screen's kernel
+    state.update(best=exact0, chain_best=[exact0] * K)
     thetas = jnp.asarray(np.repeat(theta0[None], K, axis=0), dtype)
     opt_state = jax.vmap(opt.init)(thetas)
     key = jax.random.key(job.train.seed)
-    state = dict(step=0, history=[], skipped=[], best=exact0, best_step=0, elapsed=0.0,
-                 variant_steps=0, compile_s=0.0, screen=None, restarts=[], checks=[],
-                 estimator="first", chain_best=[exact0] * K)  # fmt: skip
     best_theta = np.asarray(theta0)
     chain_best_theta = np.repeat(theta0[None], K, axis=0)
     if saved is not None:
@@ -127,12 +137,13 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
         chain_best_theta = arrays["chain_best_theta"]
         opt_state = _checkpoint.restore_tree("opt", opt_state, arrays)
         key = _checkpoint.restore_tree("key", key, arrays)
+        restore_widths(ev, state)
     ev.variant_steps = state["variant_steps"]
     compile_before = state["compile_s"]  # compile time of the runs before a resume
     clock = Clock(ev, state["elapsed"])
     if saved is None:
         if job.optimizer.screen > 1:
-            starts, scores, state["screen"] = screen(ev, K)
+            starts, scores, state["screen"] = screen(ev, K, state)
             state["screen"]["elapsed_s"] = clock.tick()
             if len(starts) < K:  # fewer candidates than chains: repeat the best
                 starts = np.vstack([starts, np.repeat(starts[:1], K - len(starts), axis=0)])
@@ -193,14 +204,16 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
         if alphas is not None:
             row["alpha"] = float(alphas[lead])
         if (k + 1) % job.optimizer.eval_every == 0 or k + 1 == steps:
-            exact = ev.objective_of(ev.population_values(np.asarray(thetas), 0.0))
+            values, sites = ev.population(np.asarray(thetas), 0.0)
+            exact = ev.objective_of(values)
             exact = np.where(np.isfinite(exact), exact, np.inf)
             row["exact"] = float(exact.min())
             lead = int(np.argmin(exact))  # the row's gains: this chain's, after any restart
             last = job.optimizer.select == "last"
             if last or exact.min() < state["best"]:
                 state["best"], state["best_step"] = float(exact.min()), k + 1
-                best_theta = np.asarray(thetas[int(np.argmin(exact))])
+                best_theta = np.asarray(thetas[lead])
+                follow_widths(ev, sites, lead, state, k + 1)  # the next steps' widths
             better = exact < np.asarray(state["chain_best"])
             for c in np.flatnonzero(better | last):
                 state["chain_best"][c] = float(exact[c])
@@ -215,6 +228,12 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
                 state["restarts"].append([k + 1, np.flatnonzero(back).tolist()])
         row.update(variant_steps=ev.variant_steps, elapsed_s=clock.tick(),
                    **tuned.as_dict(tuned.from_theta(np.asarray(thetas[lead]))))  # fmt: skip
+        if k + 1 == _mid_eval(job) and state["estimator"] != "zeroth":
+            counted = ev.variant_steps
+            with clock.paused():  # it informs the report only: not the run's cost
+                _record_check(problem, ev, best_theta, job.smoothing.factor(k + 1, steps),
+                              "mid", state, check_chaos, pad=job.optimizer.screen)  # fmt: skip
+            ev.variant_steps = counted
         state["history"].append(row)
         state["step"] = k + 1
         if (k + 1) % job.optimizer.checkpoint_every == 0 or k + 1 == steps:
@@ -235,6 +254,14 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
                       pad=job.optimizer.screen)  # fmt: skip
         result.checks = state["checks"]
     return result
+
+
+def _mid_eval(job) -> int:
+    """The step of the exact-model evaluation halfway through the run (its mid check),
+    0 where none lies strictly between the start and the last step."""
+    every, steps = job.optimizer.eval_every, job.optimizer.steps
+    k = -(-steps // (2 * every)) * every  # the first evaluation at or after half-way
+    return k if 0 < k < steps else 0
 
 
 ZEROTH_PAIRS = 6  # antithetic directions per zeroth-order estimate
