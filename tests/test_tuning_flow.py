@@ -1,6 +1,6 @@
 """The tuning package as one flow, job -> problem -> method -> result -> report: the job
 travels inside the problem, each output file is written once, the smoothing widths go one
-way (computed from the exact model's site RMS, given to the evaluator, reported), and the
+way (computed from the exact model's site RMS, given to the evaluator, recorded, reported), and the
 report compiles one kernel per distinct structure."""
 
 import ast
@@ -70,8 +70,9 @@ def test_each_output_is_written_once(tuned_out):
 
 
 def test_the_widths_go_one_way(tuned_out):
-    """The widths the report gives are the site RMS of the exact model at the initial
-    gains, computed again here from the job alone: nothing changed them on the way."""
+    """The widths the run starts from are the site RMS of the exact model at the initial
+    gains, computed again here from the job alone; each later setting is recorded, the
+    result's are the last, and the report gives them all: nothing changed them aside."""
     job, out, result, report, _ = tuned_out
     problem = tuning.prepare(job)
     ev = problem.evaluator()
@@ -84,14 +85,19 @@ def test_the_widths_go_one_way(tuned_out):
         for name, (start, _) in zip(group.scenarios, group.slices)
     }  # fmt: skip
     assert ev.widths is None  # computing them set nothing
-    assert result.widths == expected
-    reported = json.loads((out / "report.json").read_text())["cost"]["smoothing"]["widths"]
+    first = result.widths_history[0]
+    assert first["step"] == 0
     for name, w in expected.items():
-        np.testing.assert_allclose([reported[name][k] for k in w], list(w.values()), rtol=1e-12)
+        np.testing.assert_allclose([first["widths"][name][k] for k in w], list(w.values()),
+                                   rtol=1e-12)  # fmt: skip
+    assert result.widths == result.widths_history[-1]["widths"]
+    reported = json.loads((out / "report.json").read_text())["cost"]["smoothing"]
+    assert reported["history"] == result.widths_history
+    assert reported["widths"] == result.widths
     # the runner's start gives the evaluator those same widths
     fresh = problem.evaluator()
     _runner.initial_scores(fresh, problem.tuned.init_theta())
-    assert fresh.widths_by_scenario() == expected
+    assert fresh.widths_by_scenario() == first["widths"]
 
 
 def test_report_compiles_one_kernel_per_structure(tmp_path, compile_log):

@@ -104,3 +104,25 @@ def rate_response(traces: dict, row: int, k: int, axis: str, title: str, path, s
     bottom.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def widths(history: list, sites: tuple, path):
+    """The smoothing widths over the run (`tuning._runner.follow_widths`'s records): one
+    panel per site, one line per scenario, log scale."""
+    scenarios = list(history[0]["widths"])
+    used = [k for k in sites if any(r["widths"][n][k] > 0 for r in history for n in scenarios)]
+    cols = min(3, max(1, len(used)))
+    rows = -(-max(1, len(used)) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    step = np.arange(len(history))
+    for ax, k in zip(axes.flat, used):
+        for n in scenarios:
+            ax.semilogy(step, [r["widths"][n][k] for r in history], ".-", lw=1, label=n)
+        ax.set_title(k, fontsize=9)
+        ax.set_xticks(step, [str(r["step"]) for r in history], fontsize=6)
+    for ax in list(axes.flat)[len(used):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6)
+    fig.supxlabel("step of each setting (0: initial gains, then the screen's best)", fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)

@@ -271,9 +271,14 @@ def verdicts(job, summary) -> dict:
 # -- files ------------------------------------------------------------------------------
 
 
-def write_history(out: Path, history: list):
+def write_history(out: Path, history: list, widths: list = ()):
+    """history.csv: one row per step; ``widths`` (`Result.widths_history`) adds a column
+    per scenario and site, ``w.<scenario>.<site>``, on the rows of steps that set them."""
     if not history:
         return
+    at = {r["step"]: r["widths"] for r in widths if r["step"] > 0}
+    history = [dict(row, **{f"w.{n}.{k}": v for n, w in at.get(row["step"], {}).items()
+                            for k, v in w.items()}) for row in history]  # fmt: skip
     keys = list(dict.fromkeys(k for row in history for k in row))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
@@ -358,7 +363,9 @@ def build_report(problem, result, runs) -> dict:
         "smoothing": {
             "factors": list(job.smoothing.factors),
             "source": "rms" if job.smoothing.widths is None else "job",
-            "widths": result.widths,
+            "follow": job.smoothing.follow,
+            "widths": result.widths,  # the last (the result check's)
+            "history": result.widths_history,  # step, scenario -> site -> width
         },
         "train_objective_exact": {INITIAL: result.exact_initial, TUNED: result.exact_final},
         "gradient": {
@@ -409,6 +416,8 @@ def write_plots(problem, result, runs, out: Path):
     initial and tuned gains, exact model)."""
     job = problem.job
     _plots.convergence(result, out / "convergence.png")
+    if result.widths_history and job.smoothing.widths is None:
+        _plots.widths(result.widths_history, SITES, out / "widths.png")
     vset = problem.heldout[job.controller]
     for gi, group in enumerate(vset.groups):
         if group.probe is not None:
@@ -600,17 +609,34 @@ def _checks_md(g) -> list:
 
 
 def _widths_md(sm) -> list:
-    """The smoothing widths the gradient's model used, per scenario (at factor 1)."""
+    """The smoothing widths the gradient's model used, per scenario (at factor 1), and how
+    they moved over the run (at most 6 of their settings, the first and the last kept)."""
     if not sm or not sm.get("widths"):
         return []
-    how = ("each site's steady RMS on the exact model at the starting gains"
-           if sm["source"] == "rms" else "the job's [smoothing] widths")  # fmt: skip
     factors = ", ".join(f"{f:g}" for f in sm["factors"])
+    history = sm.get("history") or [dict(step=0, widths=sm["widths"])]
+    if sm["source"] != "rms":
+        how = "the job's [smoothing] widths"
+        history = history[-1:]
+    elif sm.get("follow", "point") == "initial":
+        how = "each site's steady RMS on the exact model at the initial gains"
+        history = history[:1]
+    else:
+        how = ("each site's steady RMS on the exact model at the run's best point so far, "
+               "from the initial gains on" + (" (geometric mean with the widths before)"
+                                              if sm.get("follow") == "mean" else ""))
+    keep = sorted(set(np.linspace(0, len(history) - 1, min(6, len(history))).round().astype(int)))
+    shown = [history[i] for i in keep]
     lines = ["## Smoothing widths", "",
-             f"Per scenario, {how}; times the homotopy factor ({factors}).", "",
-             "| scenario | " + " | ".join(SITES) + " |", "|---|" + "---|" * len(SITES)]  # fmt: skip
-    for name, w in sm["widths"].items():
-        lines.append(f"| {name} | " + " | ".join(f"{w[k]:.3g}" for k in SITES) + " |")
+             f"Per scenario, {how}; times the homotopy factor ({factors}). Columns: the step "
+             "after which each setting held (0: the initial gains, then the screen's best; "
+             f"{len(history)} settings in all, report.json and widths.png have each).", "",
+             "| scenario | site | " + " | ".join(f"step {r['step']}" for r in shown) + " |",
+             "|---|---|" + "---|" * len(shown)]  # fmt: skip
+    for name in history[0]["widths"]:
+        for k in SITES:
+            cells = [f"{r['widths'][name][k]:.3g}" for r in shown]
+            lines.append(f"| {name} | {k} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

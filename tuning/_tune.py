@@ -49,7 +49,7 @@ def _run(problem, method, out, resume, progress, on_step, report, t0, extra=None
         (out / _checkpoint.NAME).unlink(missing_ok=True)
     result = METHODS[method](problem, out, resume=resume, progress=progress,
                              on_step=on_step, **(extra or {}))  # fmt: skip
-    _report.write_history(out, result.history)
+    _report.write_history(out, result.history, result.widths_history)
     _report.tuned_configs(problem, result.theta, out)
     summary = None
     if report:
