@@ -7,10 +7,11 @@ of each ``[smoothing] follow`` rule there.
 
 RUN_DIR: the folder of a finished ``jaxlos tune --method grad`` run (its report.json
 names the job; ``--seed``: its training seed, where bench_tuning.py changed it).
-Points: the screened start, the run's mid-run evaluation and its result. Widths at
-each: the initial gains' site RMS (``initial``), the point's own (``point``), and at the
-start their geometric mean (``mean``'s first move). Writes results.json and results.md
-under --out.
+Points (``--points``): the screened start, the run's mid-run evaluation and its result.
+Widths at each: the initial gains' site RMS (``initial``), the point's own (``point``),
+and at the start their geometric mean (``mean``'s first move); ``--sites``: also the
+point's widths x0.3, and each site's alone x0.1 (which site bends the gradient). Writes
+results.json and results.md under --out.
 """
 
 import argparse
@@ -32,12 +33,12 @@ def _points(run: Path, tuned, mid_step: int) -> dict:
     return {w: tuned.to_theta([g[n] for n in tuned.names]) for w, g in gains.items()}
 
 
-def measure(run: Path, seed=None) -> dict:
+def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=False) -> dict:
     from jaxlos.tuning import _check
     from jaxlos.tuning._runner import initial_scores
     from jaxlos.tuning._train import _mid_eval
 
-    from jaxlos import tuning
+    from jaxlos import SITES, tuning
 
     report = json.loads((run / "report.json").read_text())
     job = tuning.load_job(report["job_file"])
@@ -51,11 +52,19 @@ def measure(run: Path, seed=None) -> dict:
     factor = job.smoothing.factor(0, job.optimizer.steps)
     rows = []
     for where, theta in _points(run, problem.tuned, _mid_eval(job)).items():
-        _, sites = ev.population(np.repeat(theta[None], pad, axis=0), 0.0)
-        point = ev.widths_from([s[0] for s in sites])
+        if where not in points:
+            continue
+        _, rms = ev.population(np.repeat(theta[None], pad, axis=0), 0.0)
+        point = ev.widths_from([s[0] for s in rms])
         rules = {"initial": initial, "point": point}
         if where == "screened":
             rules["mean"] = [{k: np.sqrt(a[k] * b[k]) for k in a} for a, b in zip(initial, point)]
+        if sites:  # which site's smoothing bends the gradient: all narrower, then one
+            rules["point x0.3"] = [{k: 0.3 * v for k, v in w.items()} for w in point]
+            for site in SITES:
+                if all(not np.any(w[site]) for w in point):
+                    continue  # a site this job does not have
+                rules[f"point, {site} x0.1"] = [dict(w, **{site: 0.1 * w[site]}) for w in point]
         for rule, widths in rules.items():
             ev.widths = widths
             c = _check.check_gradient(ev, theta, factor, where, pad_to=pad)
@@ -81,6 +90,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--points", default="screened,mid,result")
+    ap.add_argument("--sites", action="store_true", help="also each site's width x0.1 alone")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_widths"))
     args = ap.parse_args(argv)
     import jaxlos  # noqa: E402  (the command's XLA settings, before JAX starts)
@@ -89,7 +100,7 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)  # as the jaxlos command
-    summary = measure(args.run.resolve(), args.seed)
+    summary = measure(args.run.resolve(), args.seed, args.points.split(","), args.sites)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
     (args.out / "results.md").write_text(markdown(summary))
