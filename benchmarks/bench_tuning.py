@@ -2,6 +2,7 @@
 
     python benchmarks/bench_tuning.py [--job configs/tune_default.toml] [--out runs/bench_tuning]
         [--methods grad,grad_x4,zeroth,cmaes] [--seeds 0,2,3] [--skip-memory]
+        [--from-runs DIR ...]
 
 Each method runs the job on each training seed (seed-major, alternating methods), with
 the jaxlos command's XLA settings, and is scored on the job's one held-out set on the
@@ -119,9 +120,11 @@ def at_time(curve, t):
     return held[-1] if held else float("nan")
 
 
-def run_methods(job_path, out, methods, seeds):
+def run_methods(job_path, out, methods, seeds, from_runs=()):
     """Each method on each training seed (seed-major, so that the host's slow and fast
-    phases fall on every method), scored on the one held-out set."""
+    phases fall on every method), scored on the one held-out set. ``from_runs``: folders
+    of earlier runs of this script (``<method>_seed<seed>`` in each) to score instead of
+    running: the runs of several processes in one table."""
     from jaxlos.tuning._tune import tune
 
     from jaxlos import tuning
@@ -132,14 +135,19 @@ def run_methods(job_path, out, methods, seeds):
         for m in methods:
             job, method = _variant(replace(base, train=replace(base.train, seed=seed)), m)
             t0 = time.perf_counter()
-            result, report = tune(job, out / f"{m}_seed{seed}", method=method, overwrite=True,
-                                  progress=False)  # fmt: skip
+            if from_runs:
+                result, report = _saved_run(from_runs, f"{m}_seed{seed}")
+                total = report["timing"]["total_s"]
+            else:
+                result, report = tune(job, out / f"{m}_seed{seed}", method=method,
+                                      overwrite=True, progress=False)  # fmt: skip
+                total = time.perf_counter() - t0
             problem = tuning.prepare(job)
             obj = report["heldout"]["objective"]
             runs[m].append(dict(
                 seed=seed, heldout_initial=obj["initial"], heldout_tuned=obj["tuned"],
                 keeps_lead=report["verdicts"]["keeps_lead"], optimisation_s=result.elapsed_s,
-                compile_s=result.compile_s, total_s=time.perf_counter() - t0,
+                compile_s=result.compile_s, total_s=total,
                 variant_steps=result.variant_steps, curve=heldout_curve(problem, result),
                 estimator=getattr(result, "estimator", None), **_mix(result.history),
                 train_exact=result.exact_final,
@@ -147,7 +155,7 @@ def run_methods(job_path, out, methods, seeds):
             ))  # fmt: skip
             print(f"{m} seed {seed}: held-out {obj['initial']:.4g} -> {obj['tuned']:.4g}, "
                   f"optimisation {result.elapsed_s:.1f} s, compile {result.compile_s:.1f} s, "
-                  f"whole job {time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
+                  f"whole job {total:.1f} s", flush=True)  # fmt: skip
     # Equal optimisation wall-clock: every run scored at the shortest mean budget.
     budget = min(np.mean([r["optimisation_s"] for r in rs]) for rs in runs.values())
     summary = {"methods": {}, "equal_wall_clock_s": float(budget), "seeds": list(seeds)}
@@ -169,6 +177,38 @@ def run_methods(job_path, out, methods, seeds):
             held = [at_time(r["curve"], t) for r in rs]
             summary["methods"][m]["mean_heldout_at_cmaes"] = float(np.nanmean(held))
     return summary
+
+
+def _saved_run(folders, name):
+    """``(result, report)`` of a finished run from its folder (report.json, history.csv),
+    the first of ``folders`` that holds ``name``: what `run_methods` reads of a result."""
+    import csv
+    from types import SimpleNamespace
+
+    for folder in folders:
+        run = Path(folder) / name
+        if (run / "report.json").is_file():
+            break
+    else:
+        raise SystemExit(f"--from-runs: no finished run {name} in {', '.join(map(str, folders))}")
+    report = json.loads((run / "report.json").read_text())
+    history = [{k: _number(v) for k, v in row.items()}
+               for row in csv.DictReader((run / "history.csv").open())]  # fmt: skip
+    c, g = report["cost"], report["cost"]["gradient"]
+    result = SimpleNamespace(
+        history=history, screen=c["screen"], elapsed_s=c["wall_clock_s"],
+        compile_s=c["compile_s"], variant_steps=c["variant_steps"],
+        estimator=g["estimator"] if report["cost"]["method"] == "grad" else None,
+        checks=g["checks"], exact_final=c["train_objective_exact"]["tuned"],
+    )  # fmt: skip
+    return result, report
+
+
+def _number(v):
+    try:
+        return float(v)
+    except ValueError:
+        return v
 
 
 def probe_memory(horizon: float, mode: str):
@@ -305,6 +345,8 @@ def main(argv=None):
     )
     ap.add_argument("--seeds", default="0,2,3", help="training seeds (the held-out seed is 1)")
     ap.add_argument("--skip-memory", action="store_true")
+    ap.add_argument("--from-runs", nargs="+", default=(), metavar="DIR",
+                    help="score the finished runs in these folders instead of running")
     ap.add_argument("--only-memory", action="store_true")
     ap.add_argument("--probe-memory", nargs=2, metavar=("HORIZON", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -325,7 +367,7 @@ def main(argv=None):
     else:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         seeds = [int(x) for x in args.seeds.split(",")]
-        summary = run_methods(args.job, out, methods, seeds)
+        summary = run_methods(args.job, out, methods, seeds, args.from_runs)
     if not args.skip_memory:
         summary["memory"] = memory_table()
     (out / "results.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
