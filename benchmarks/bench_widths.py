@@ -10,8 +10,9 @@ names the job; ``--seed``: its training seed, where bench_tuning.py changed it).
 Points (``--points``): the screened start, the run's mid-run evaluation and its result.
 Widths at each: the initial gains' site RMS (``initial``), the point's own (``point``),
 and at the start their geometric mean (``mean``'s first move); ``--sites``: also the
-point's widths x0.3, and each site's alone x0.1 (which site bends the gradient). Writes
-results.json and results.md under --out.
+point's widths x0.3, and each site's alone x0.1 (which site bends the gradient);
+``--window``: another ``[gradient] window``. Writes results.json and results.md under
+--out.
 """
 
 import argparse
@@ -33,7 +34,8 @@ def _points(run: Path, tuned, mid_step: int) -> dict:
     return {w: tuned.to_theta([g[n] for n in tuned.names]) for w, g in gains.items()}
 
 
-def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=False) -> dict:
+def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=False,
+            window=None) -> dict:
     from jaxlos.tuning import _check
     from jaxlos.tuning._runner import initial_scores
     from jaxlos.tuning._train import _mid_eval
@@ -44,6 +46,8 @@ def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=Fa
     job = tuning.load_job(report["job_file"])
     if seed is not None:
         job = replace(job, train=replace(job.train, seed=seed))
+    if window is not None:  # the tangents' window (truncated sensitivity; 0: whole horizon)
+        job = replace(job, gradient=replace(job.gradient, window=window))
     problem = tuning.prepare(job)
     ev = problem.evaluator()
     pad = job.optimizer.screen
@@ -71,12 +75,13 @@ def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=Fa
             rows.append(dict(where=where, rule=rule, cosine=c.as_dict()["cosine"], bias=c.bias,
                              informative=c.informative))  # fmt: skip
             print(where, rule, _check.describe(c), flush=True)
-    return dict(job=job.name, run=str(run), factor=factor, rows=rows)
+    return dict(job=job.name, run=str(run), factor=factor, window=job.gradient.window, rows=rows)
 
 
 def markdown(s) -> str:
     steps = list(s["rows"][0]["cosine"])
-    lines = [f"{s['job']} (run {s['run']}), factor {s['factor']:g}:", "",
+    lines = [f"{s['job']} (run {s['run']}), factor {s['factor']:g}, window "
+             f"{s.get('window')}:", "",
              "| point | widths | " + " | ".join(f"cosine h={h}" for h in steps)
              + " | bias | informative |", "|---|---|" + "---|" * (len(steps) + 2)]  # fmt: skip
     for r in s["rows"]:
@@ -92,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--points", default="screened,mid,result")
     ap.add_argument("--sites", action="store_true", help="also each site's width x0.1 alone")
+    ap.add_argument("--window", type=int, default=None, help="[gradient] window for the checks")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_widths"))
     args = ap.parse_args(argv)
     import jaxlos  # noqa: E402  (the command's XLA settings, before JAX starts)
@@ -100,7 +106,8 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)  # as the jaxlos command
-    summary = measure(args.run.resolve(), args.seed, args.points.split(","), args.sites)
+    summary = measure(args.run.resolve(), args.seed, args.points.split(","), args.sites,
+                      args.window)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
     (args.out / "results.md").write_text(markdown(summary))
