@@ -92,7 +92,9 @@ def _variant(job, name):
     if name.startswith("grad_x"):  # several Adam chains side by side
         return replace(job, optimizer=replace(o, starts=int(name[6:]))), "grad"
     if name == "grad_full":  # full-horizon tangents instead of truncated windows
-        return replace(job, gradient=replace(g, window=0)), "grad"
+        # each scenario's window was resolved from [gradient] window when the job loaded
+        scenarios = tuple(replace(s, window=0) for s in job.scenarios)
+        return replace(job, gradient=replace(g, window=0), scenarios=scenarios), "grad"
     if name == "zeroth":  # zeroth-order estimates of the exact objective, same Adam
         return replace(job, gradient=replace(g, estimator="zeroth")), "grad"
     if name.startswith("alpha"):  # Suh et al.'s alpha-order mix of first and zeroth order

@@ -47,7 +47,8 @@ def measure(run: Path, seed=None, points=("screened", "mid", "result"), sites=Fa
     if seed is not None:
         job = replace(job, train=replace(job.train, seed=seed))
     if window is not None:  # the tangents' window (truncated sensitivity; 0: whole horizon)
-        job = replace(job, gradient=replace(job.gradient, window=window))
+        job = replace(job, gradient=replace(job.gradient, window=window),
+                      scenarios=tuple(replace(s, window=window) for s in job.scenarios))
     problem = tuning.prepare(job)
     ev = problem.evaluator()
     pad = job.optimizer.screen
