@@ -627,11 +627,13 @@ def _widths_md(sm) -> list:
                                               if sm.get("follow") == "mean" else ""))
     keep = sorted(set(np.linspace(0, len(history) - 1, min(6, len(history))).round().astype(int)))
     shown = [history[i] for i in keep]
+    labels = ["initial" if i == 0 else "screen" if history[i]["step"] == 0
+              else f"step {history[i]['step']}" for i in keep]  # fmt: skip
     lines = ["## Smoothing widths", "",
              f"Per scenario, {how}; times the homotopy factor ({factors}). Columns: the step "
-             "after which each setting held (0: the initial gains, then the screen's best; "
+             "after which each setting held (the initial gains', the screen's best's; "
              f"{len(history)} settings in all, report.json and widths.png have each).", "",
-             "| scenario | site | " + " | ".join(f"step {r['step']}" for r in shown) + " |",
+             "| scenario | site | " + " | ".join(labels) + " |",
              "|---|---|" + "---|" * len(shown)]  # fmt: skip
     for name in history[0]["widths"]:
         for k in SITES:
