@@ -2,6 +2,7 @@
 
     python benchmarks/bench_tuning.py [--job configs/tune_default.toml] [--out runs/bench_tuning]
         [--methods grad,grad_x4,zeroth,cmaes] [--seeds 0,2,3] [--skip-memory]
+        [--from-runs DIR ...]
 
 Each method runs the job on each training seed (seed-major, alternating methods), with
 the jaxlos command's XLA settings, and is scored on the job's one held-out set on the
@@ -10,7 +11,9 @@ shortest method's mean optimisation wall-clock, optimisation wall-clock, compile
 job, variant-steps), the means, and the method with the lowest mean held-out at equal
 wall-clock. A result's held-out cost over time is the held-out objective of its
 best-so-far gains by the exact training objective (scored afterwards, in one batched
-call). Methods: ``grad`` (the job as shipped), ``grad_xK`` (K Adam chains side by side
+call). Methods: ``grad`` (the job as shipped), ``grad_point`` / ``grad_mean`` /
+``grad_initial`` (``[smoothing] follow``: widths from each new best point, averaged
+with the widths before, or the initial gains' throughout), ``grad_xK`` (K Adam chains side by side
 from the screen's best), ``grad_full`` (full-horizon tangents), ``homotopy`` and
 ``homotopy_xK`` (widths from 1x down to 0.03x their RMS over the run), ``zeroth``
 (zeroth-order estimates of the exact objective, same Adam), ``alpha`` and ``alpha_xK``
@@ -80,13 +83,18 @@ def _variant(job, name):
         return replace(job, cmaes=replace(job.cmaes, generations=int(name[7:]))), "cmaes"
     if name == "grad":
         return job, "grad"
+    for rule in ("initial", "mean", "point"):  # how the widths follow the gains
+        if name == f"grad_{rule}":
+            return replace(job, smoothing=replace(job.smoothing, follow=rule)), "grad"
     if name.startswith("homotopy"):  # widths from 1x down to 0.03x their RMS over the run
         job = replace(job, smoothing=replace(job.smoothing, factors=(1.0, 0.03)))
         return _variant(job, "grad" + name[len("homotopy") :])
     if name.startswith("grad_x"):  # several Adam chains side by side
         return replace(job, optimizer=replace(o, starts=int(name[6:]))), "grad"
     if name == "grad_full":  # full-horizon tangents instead of truncated windows
-        return replace(job, gradient=replace(g, window=0)), "grad"
+        # each scenario's window was resolved from [gradient] window when the job loaded
+        scenarios = tuple(replace(s, window=0) for s in job.scenarios)
+        return replace(job, gradient=replace(g, window=0), scenarios=scenarios), "grad"
     if name == "zeroth":  # zeroth-order estimates of the exact objective, same Adam
         return replace(job, gradient=replace(g, estimator="zeroth")), "grad"
     if name.startswith("alpha"):  # Suh et al.'s alpha-order mix of first and zeroth order
@@ -114,9 +122,11 @@ def at_time(curve, t):
     return held[-1] if held else float("nan")
 
 
-def run_methods(job_path, out, methods, seeds):
+def run_methods(job_path, out, methods, seeds, from_runs=()):
     """Each method on each training seed (seed-major, so that the host's slow and fast
-    phases fall on every method), scored on the one held-out set."""
+    phases fall on every method), scored on the one held-out set. ``from_runs``: folders
+    of earlier runs of this script (``<method>_seed<seed>`` in each) to score instead of
+    running: the runs of several processes in one table."""
     from jaxlos.tuning._tune import tune
 
     from jaxlos import tuning
@@ -127,20 +137,27 @@ def run_methods(job_path, out, methods, seeds):
         for m in methods:
             job, method = _variant(replace(base, train=replace(base.train, seed=seed)), m)
             t0 = time.perf_counter()
-            result, report = tune(job, out / f"{m}_seed{seed}", method=method, overwrite=True,
-                                  progress=False)  # fmt: skip
+            if from_runs:
+                result, report = _saved_run(from_runs, f"{m}_seed{seed}")
+                total = report["timing"]["total_s"]
+            else:
+                result, report = tune(job, out / f"{m}_seed{seed}", method=method,
+                                      overwrite=True, progress=False)  # fmt: skip
+                total = time.perf_counter() - t0
             problem = tuning.prepare(job)
             obj = report["heldout"]["objective"]
             runs[m].append(dict(
                 seed=seed, heldout_initial=obj["initial"], heldout_tuned=obj["tuned"],
                 keeps_lead=report["verdicts"]["keeps_lead"], optimisation_s=result.elapsed_s,
-                compile_s=result.compile_s, total_s=time.perf_counter() - t0,
+                compile_s=result.compile_s, total_s=total,
                 variant_steps=result.variant_steps, curve=heldout_curve(problem, result),
                 estimator=getattr(result, "estimator", None), **_mix(result.history),
+                train_exact=result.exact_final,
+                checks=[dict(where=c["where"], cosine=c["cosine"]) for c in result.checks],
             ))  # fmt: skip
             print(f"{m} seed {seed}: held-out {obj['initial']:.4g} -> {obj['tuned']:.4g}, "
                   f"optimisation {result.elapsed_s:.1f} s, compile {result.compile_s:.1f} s, "
-                  f"whole job {time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
+                  f"whole job {total:.1f} s", flush=True)  # fmt: skip
     # Equal optimisation wall-clock: every run scored at the shortest mean budget.
     budget = min(np.mean([r["optimisation_s"] for r in rs]) for rs in runs.values())
     summary = {"methods": {}, "equal_wall_clock_s": float(budget), "seeds": list(seeds)}
@@ -162,6 +179,38 @@ def run_methods(job_path, out, methods, seeds):
             held = [at_time(r["curve"], t) for r in rs]
             summary["methods"][m]["mean_heldout_at_cmaes"] = float(np.nanmean(held))
     return summary
+
+
+def _saved_run(folders, name):
+    """``(result, report)`` of a finished run from its folder (report.json, history.csv),
+    the first of ``folders`` that holds ``name``: what `run_methods` reads of a result."""
+    import csv
+    from types import SimpleNamespace
+
+    for folder in folders:
+        run = Path(folder) / name
+        if (run / "report.json").is_file():
+            break
+    else:
+        raise SystemExit(f"--from-runs: no finished run {name} in {', '.join(map(str, folders))}")
+    report = json.loads((run / "report.json").read_text())
+    history = [{k: _number(v) for k, v in row.items()}
+               for row in csv.DictReader((run / "history.csv").open())]  # fmt: skip
+    c, g = report["cost"], report["cost"]["gradient"]
+    result = SimpleNamespace(
+        history=history, screen=c["screen"], elapsed_s=c["wall_clock_s"],
+        compile_s=c["compile_s"], variant_steps=c["variant_steps"],
+        estimator=g["estimator"] if report["cost"]["method"] == "grad" else None,
+        checks=g["checks"], exact_final=c["train_objective_exact"]["tuned"],
+    )  # fmt: skip
+    return result, report
+
+
+def _number(v):
+    try:
+        return float(v)
+    except ValueError:
+        return v
 
 
 def probe_memory(horizon: float, mode: str):
@@ -256,6 +305,18 @@ def markdown(s) -> str:
         if per:
             cells = "; ".join(f"{m} " + " / ".join(f"{x:.2f}" for x in xs) for m, xs in per.items())
             lines += ["", f"{what[0].upper() + what[1:]}, per seed: {cells}."]
+    checked = [(m, r) for m, v in s["methods"].items() for r in v["runs"] if r.get("checks")]
+    if checked:  # the gradient check along each run (`tuning._check`)
+        lines += ["", "Gradient check along the runs: cosine with the exact model's central "
+                  "difference at h = " + " / ".join(checked[0][1]["checks"][0]["cosine"])
+                  + " (log-gain units), per checked point:", "",
+                  "| method | seed | estimator | " + " | ".join(
+                      c["where"] for c in checked[0][1]["checks"]) + " |",
+                  "|---|---|---|" + "---|" * len(checked[0][1]["checks"])]  # fmt: skip
+        for m, r in checked:
+            cells = " | ".join(" / ".join(f"{x:+.2f}" for x in c["cosine"].values())
+                               for c in r["checks"])  # fmt: skip
+            lines.append(f"| {m} | {r['seed']} | {r['estimator']} | {cells} |")
     lines += ["", f"Lowest mean held-out at equal wall-clock: **{s['best_at_equal_wall_clock']}**."]
     return "\n".join(lines) + "\n" + _memory_markdown(s)
 
@@ -286,6 +347,8 @@ def main(argv=None):
     )
     ap.add_argument("--seeds", default="0,2,3", help="training seeds (the held-out seed is 1)")
     ap.add_argument("--skip-memory", action="store_true")
+    ap.add_argument("--from-runs", nargs="+", default=(), metavar="DIR",
+                    help="score the finished runs in these folders instead of running")
     ap.add_argument("--only-memory", action="store_true")
     ap.add_argument("--probe-memory", nargs=2, metavar=("HORIZON", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -306,7 +369,7 @@ def main(argv=None):
     else:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         seeds = [int(x) for x in args.seeds.split(",")]
-        summary = run_methods(args.job, out, methods, seeds)
+        summary = run_methods(args.job, out, methods, seeds, args.from_runs)
     if not args.skip_memory:
         summary["memory"] = memory_table()
     (out / "results.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
