@@ -156,6 +156,13 @@ def test_command_writes_report_and_a_config_simulate_takes(paper, tmp_path):
     assert {p["key"] for p in d["params"]} == {s.split("=")[0] for s in specs}
     assert (out / "traces.png").stat().st_size > 10000
     assert "| plant.inertia_scale |" in (out / "report.md").read_text()
+    # a value whose std. error is over half of it is named as such, and only that one
+    from jaxlos.fit import _report
+
+    d["params"][0] = {**d["params"][0], "rel_se": 2.0, "at_bound": False, "determined": True}
+    rows = [r for r in _report.markdown(d).splitlines() if r.startswith("| pitch.")
+            or r.startswith("| plant.")]  # fmt: skip
+    assert ["poorly determined" in r for r in rows] == [True] + [False] * (len(rows) - 1)
     fitted = jaxlos.load_config(out / "fitted.toml")
     value = {p["key"]: p["value"] for p in d["params"]}
     assert float(fitted.plant.inertia_scale) == pytest.approx(value["plant.inertia_scale"])

@@ -10,6 +10,9 @@ from .. import _config, _io
 from .._resources import shipped_configs
 from ._run import FitResult
 
+# A fitted value whose std. error exceeds this fraction of it is named as poorly determined.
+POORLY_DETERMINED = 0.5
+
 
 def summary(r: FitResult) -> dict:
     prob, s = r.setup.problem, r.setup
@@ -68,6 +71,8 @@ def markdown(d: dict) -> str:
     for p in d["params"]:
         note = "not determined by this log" if not p["determined"] else (
             "at a bound" if p["at_bound"] else "")
+        if not note and p["rel_se"] is not None and p["rel_se"] > POORLY_DETERMINED:
+            note = "poorly determined: its std. error is over half its value"
         rel = "-" if p["rel_se"] is None else f"{100 * p['rel_se']:.2g}%"
         lines.append(
             f"| {p['key']} | {p['start']:.6g} | {p['value']:.6g} | {_g(p['se'])} | {rel} | "
