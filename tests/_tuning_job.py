@@ -38,3 +38,17 @@ def write_job(path, **changes):
             table[key] = value
     path.write_text(tomli_w.dumps(table))
     return path
+
+
+class Interrupt(Exception):
+    """Raised by `stop_after`'s hook: a run killed after a checkpoint."""
+
+
+def stop_after(n):
+    """An ``on_step`` hook that interrupts a run after step ``n``."""
+
+    def hook(step):
+        if step == n:
+            raise Interrupt
+
+    return hook

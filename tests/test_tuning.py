@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _tuning_job import JOB, write_job  # noqa: F401 (JOB: the tiny job, shared)
+from _tuning_job import JOB, Interrupt, stop_after, write_job  # noqa: F401 (JOB: the tiny job, shared)
 from jaxlos.tuning import _checkpoint, _scenarios
 from jaxlos.tuning import _tune as tune_module
 from jaxlos.tuning._cmaes import run_cmaes
@@ -189,18 +189,6 @@ def test_worse_exact_point_sends_the_run_back_to_the_best(job, problem, tmp_path
     assert result.exact_final == best
 
 
-class Interrupt(Exception):
-    pass
-
-
-def _stop_after(n):
-    def hook(step):
-        if step == n:
-            raise Interrupt
-
-    return hook
-
-
 def _comparable(history):
     return [{k: v for k, v in row.items() if k != "elapsed_s"} for row in history]
 
@@ -211,7 +199,7 @@ def test_resume_gives_the_uninterrupted_result(job, problem, tmp_path, method):
     whole = run(problem, tmp_path / "whole", progress=False)
     part = tmp_path / "part"
     with pytest.raises(Interrupt):  # killed after step 3; the last checkpoint is step 2
-        run(problem, part, progress=False, on_step=_stop_after(3))
+        run(problem, part, progress=False, on_step=stop_after(3))
     meta, _ = _checkpoint.load(part, job, method, tune_module.SHAPES[method](problem))
     assert meta["step"] == 2
     resumed = run(problem, part, resume=True, progress=False)
@@ -262,7 +250,7 @@ def test_a_resumed_run_writes_what_the_uninterrupted_run_writes(job, tmp_path, m
     whole, part = tmp_path / "whole", tmp_path / "part"
     tuning.tune(job, whole, method=method, progress=False)
     with pytest.raises(Interrupt):
-        tuning.tune(job, part, method=method, progress=False, on_step=_stop_after(3))
+        tuning.tune(job, part, method=method, progress=False, on_step=stop_after(3))
     assert not (part / "report.json").exists()
     tuning.tune(job, part, method=method, resume=True, progress=False)
     assert _folder(part) == _folder(whole)

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from _tuning_job import write_job
+from _tuning_job import Interrupt, stop_after, write_job
 from jaxlos.tuning import _checkpoint
 from jaxlos.tuning import _tune as tune_module
 from jaxlos.tuning._cmaes import run_cmaes
@@ -139,7 +139,7 @@ def test_a_resumed_run_smooths_with_the_moved_widths(point, tmp_path, method):
         whole = run(problem, tmp_path / "whole", progress=False)
     part = tmp_path / "part"
     with pytest.raises(Interrupt):
-        run(problem, part, progress=False, on_step=_stop_after(3))
+        run(problem, part, progress=False, on_step=stop_after(3))
     meta, _ = _checkpoint.load(part, problem.job, method, tune_module.SHAPES[method](problem))
     assert meta["step"] == 2
     moved = [r for r in meta["widths"] if r["widths"] != meta["widths"][0]["widths"]]
@@ -151,13 +151,3 @@ def test_a_resumed_run_smooths_with_the_moved_widths(point, tmp_path, method):
     assert [{k: v for k, v in r.items() if k != "elapsed_s"} for r in resumed.history] == strip
 
 
-class Interrupt(Exception):
-    pass
-
-
-def _stop_after(n):
-    def hook(step):
-        if step == n:
-            raise Interrupt
-
-    return hook
