@@ -89,9 +89,20 @@ def map_variants(fn, tree, in_axes=0):
     return _map_variants_jit(fn, treedef, axes, leaves)
 
 
+def map_batch(fn, tree):
+    """``fn(tree)`` for an ``fn`` that maps a batch itself (every leaf of ``tree`` with a
+    leading variant axis, and so every leaf of the result): spread over the devices and
+    run in passes, as `map_variants`. Inside a jitted function only."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+
+    def run(batch):
+        return fn(jax.tree_util.tree_unflatten(treedef, spread(batch, batch[0].shape[0])))
+
+    return _in_passes(run, leaves)
+
+
 def _map_variants(fn, treedef, axes, leaves):
     mapped = [i for i, a in enumerate(axes) if a is not None]
-    size = leaves[mapped[0]].shape[0]
 
     def run(batch):
         def one(*values):
@@ -102,7 +113,13 @@ def _map_variants(fn, treedef, axes, leaves):
 
         return jax.vmap(one)(*spread(batch, batch[0].shape[0]))
 
-    batch = [leaves[i] for i in mapped]
+    return _in_passes(run, [leaves[i] for i in mapped])
+
+
+def _in_passes(run, batch):
+    """``run(batch)`` on the list of arrays ``batch`` (one leading variant axis), in
+    passes of `pass_size` variants one after the other (``jax.lax.map``)."""
+    size = batch[0].shape[0]
     chunk = pass_size(size)
     if chunk == size:
         return run(batch)

@@ -365,15 +365,23 @@ def _block_size(n_rate: int, checkpoint: bool, window: int) -> int:
 
 
 def _simulate(
-    params: Params, trace_every: int | None = None, checkpoint: bool = False, window: int = 0
+    params: Params,
+    trace_every: int | None = None,
+    checkpoint: bool = False,
+    window: int = 0,
+    batched: bool = False,
 ) -> SimResult:
-    params = loop_params(params)
+    # batched: ``params`` hold a leading variant axis, and each per-variant function is
+    # vmapped inside the loop body (`_each`), so the body is traced once, batched, instead
+    # of traced and then batched again by vmap's scan rule.
+    each = _each if batched else _as_is
+    params = each(loop_params)(params)
     sim = params.sim
 
     def sample(carry, inputs):
         state, accs = carry
-        state, out = step(params, state, inputs)
-        return (state, update_metrics(params, accs, out)), out
+        state, out = each(step, in_axes=(0, 0, _inputs_axes(inputs)))(params, state, inputs)
+        return (state, each(update_metrics)(params, accs, out)), out
 
     def metrics_only(carry, inputs):
         return sample(carry, inputs)[0], None
@@ -385,17 +393,21 @@ def _simulate(
         # differentiated, for about one more forward pass of work.
         metrics_only = jax.checkpoint(metrics_only)
 
+    draw = each(step_inputs, in_axes=(0, None), out_axes=StepInputs(None, 0, 0))
+
     def block(carry, first, count, keep):
         """``count`` rate samples from ``first``; ``keep`` returns their outputs. The
         gyro draws of the block are drawn as one vectorized call."""
         if window:  # truncated sensitivity: the state's tangent restarts at each block
             carry = (jax.lax.stop_gradient(carry[0]), carry[1])
-        inputs = jax.vmap(lambda i: step_inputs(params, i))(first + jnp.arange(count))
+        inputs = jax.vmap(lambda i: draw(params, i))(first + jnp.arange(count))
         if keep:
             return jax.lax.scan(sample, carry, inputs)
         return jax.lax.scan(metrics_only, carry, inputs)[0], None
 
-    carry = _batched_like(sim.dt, (init_state(params), init_metrics(params)))
+    carry = (each(init_state)(params), each(init_metrics)(params))
+    if not batched:
+        carry = _batched_like(sim.dt, carry)
     if trace_every is None:
         size = _block_size(sim.n_rate, checkpoint, window)
         n_blocks, rest = divmod(sim.n_rate, size)
@@ -422,8 +434,22 @@ def _simulate(
         carry, traces = jax.lax.scan(
             traced_block, carry, trace_every * jnp.arange(sim.n_rate // trace_every)
         )
+        if batched:  # samples x variants -> variants x samples, as vmap gives them
+            traces = jax.tree_util.tree_map(lambda y: jnp.moveaxis(y, 0, 1), traces)
     state, accs = carry
-    return SimResult(finalize_metrics(params, accs), traces, state)
+    return SimResult(each(finalize_metrics)(params, accs), traces, state)
+
+
+def _as_is(fn, in_axes=None, out_axes=None):
+    return fn
+
+
+def _each(fn, in_axes=0, out_axes=0):
+    return jax.vmap(fn, in_axes=in_axes, out_axes=out_axes)
+
+
+def _inputs_axes(inputs):
+    return StepInputs(None, 0, None if inputs.hardware_noise is None else 0)
 
 
 def _batched_like(ref, tree):
@@ -561,9 +587,11 @@ def _simulate_batch(
     """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
 
     With several jax devices the variants are split over them; where XLA compiles the loop
-    as one kernel, they run in cache-sized passes (`_devices.map_variants`)."""
-    fn = functools.partial(_simulate, trace_every=trace_every, checkpoint=checkpoint, window=window)
-    return _devices.map_variants(fn, params)
+    as one kernel, they run in cache-sized passes (`_devices.map_batch`)."""
+    fn = functools.partial(
+        _simulate, trace_every=trace_every, checkpoint=checkpoint, window=window, batched=True
+    )
+    return _devices.map_batch(fn, params)
 
 
 simulate_batch = _Checked(
