@@ -8,6 +8,8 @@ import copy
 import json
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from _tuning_job import JOB, write_job
@@ -122,3 +124,14 @@ def test_report_compiles_one_kernel_per_structure(tmp_path, compile_log):
     runs = _report.evaluate(problem, theta0 - 0.2)
     assert [n for n in compile_log.names()[again:] if "simulate_batch" in n] == []
     assert set(runs) == {"initial", "tuned", *job.compare, "stress"}
+
+
+def test_the_evaluator_passes_a_whole_batch_as_it_is_and_gathers_rows_in_one_call():
+    """A generation's batch is not copied leaf by leaf (about 200 eager gathers cost
+    more than its simulation); a chunk's rows are those rows."""
+    tree = {"a": jnp.arange(6.0), "b": jnp.arange(12.0).reshape(6, 2)}
+    assert tuning.Evaluator._rows(tree, np.arange(6)) is tree
+    rows = np.array([5, 0, 5])
+    part = tuning.Evaluator._rows(tree, rows)
+    np.testing.assert_array_equal(part["b"], np.asarray(tree["b"])[rows])
+    np.testing.assert_array_equal(part["a"], [5.0, 0.0, 5.0])

@@ -38,6 +38,11 @@ def with_widths(params, widths: dict):
     return replace(params, smoothing=replace(old, **values))
 
 
+@jax.jit
+def _take_rows(tree, rows):
+    return jax.tree_util.tree_map(lambda x: x[rows], tree)
+
+
 def exact(params):
     """``params`` with every smoothing width 0: the exact model."""
     return with_widths(params, dict.fromkeys(SITES, 0.0))
@@ -246,7 +251,13 @@ class Evaluator:
 
     @staticmethod
     def _rows(tree, rows):
-        return jax.tree_util.tree_map(lambda x: x[rows], tree)
+        """The rows ``rows`` of every leaf: the tree itself where they are all of them,
+        in order, else one jitted gather (a params batch has about 200 leaves, and
+        indexing each apart costs more than a generation's simulation)."""
+        size = jax.tree_util.tree_leaves(tree)[0].shape[0]
+        if len(rows) == size and np.array_equal(rows, np.arange(size)):
+            return tree
+        return _take_rows(tree, jnp.asarray(rows))
 
     # -- public ---------------------------------------------------------------------------
 
