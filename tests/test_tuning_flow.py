@@ -126,6 +126,31 @@ def test_report_compiles_one_kernel_per_structure(tmp_path, compile_log):
     assert set(runs) == {"initial", "tuned", *job.compare, "stress"}
 
 
+def test_the_report_runs_ahead_of_the_tuner_what_the_tuned_gains_do_not_change(
+    tmp_path, compile_log
+):
+    """`_report.Ahead` (started beside the tuner) runs the initial gains and the compared
+    controllers and compiles every kernel: after it, the tuned gains' runs compile
+    nothing, and the report is the one `evaluate` gives alone. (A horizon no other test
+    uses: nothing compiled before.)"""
+    path = write_job(tmp_path / "ahead.toml", heldout={"horizon": 0.029})
+    problem = tuning.prepare(tuning.load_job(path))
+    theta = problem.tuned.init_theta() + 0.1
+    ahead = _report.Ahead(problem)
+    assert ahead.beside.is_set()  # one compile at a time while the tuner runs
+    fixed = ahead.wait()
+    assert not ahead.beside.is_set()
+    assert {label for _, label in fixed} == {"initial", *problem.job.compare}
+    start = len(compile_log)
+    runs = _report.evaluate(problem, theta, ahead)
+    assert [n for n in compile_log.names()[start:] if "simulate_batch" in n] == []
+    alone = _report.evaluate(problem, theta)
+    assert set(runs) == set(alone)
+    for label in runs:
+        a, b = jax.tree_util.tree_leaves(runs[label]), jax.tree_util.tree_leaves(alone[label])
+        assert len(a) == len(b) and all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b))
+
+
 def test_the_evaluator_passes_a_whole_batch_as_it_is_and_gathers_rows_in_one_call():
     """A generation's batch is not copied leaf by leaf (about 200 eager gathers cost
     more than its simulation); a chunk's rows are those rows."""

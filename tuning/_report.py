@@ -11,7 +11,7 @@ import csv
 import io
 import math
 import os
-from concurrent.futures import ThreadPoolExecutor
+import threading
 from pathlib import Path
 
 import jax
@@ -30,6 +30,7 @@ from ._grad import exact
 
 INITIAL, TUNED = "initial", "tuned"
 STRESS = "stress"  # key of the stress scenarios' runs beside the held-out labels
+HELDOUT = "heldout"
 
 
 def exact_params(params, tuned=None, theta=None):
@@ -64,13 +65,15 @@ def _plan_set(vset, tuned, theta, traces) -> list:
     return plan
 
 
-def run_planned(plans: list) -> list:
+def run_planned(plans: list, beside=None) -> list:
     """Run plans of `_plan_set` through `jaxlos.simulate_batch`; ``[(metrics, traces) per
     group] per plan``. Each distinct structure compiles once (gains and every other
     value are arguments, so initial, tuned and re-scored gains share a kernel), and the
     distinct ones compile side by side: XLA compiles on one core, lowering holds
-    Python, so while one is lowered the others compile."""
-    compiled = _compile_all([run for plan in plans for run in plan if not _is_probe(run)])
+    Python, so while one is lowered the others compile. ``beside``: a
+    ``threading.Event`` set while a tuner runs beside this call (one compile at a time)."""
+    runs = [run for plan in plans for run in plan if not _is_probe(run)]
+    compiled = _compile_all(runs, beside)
     out = []
     for plan in plans:
         per_group = []
@@ -99,25 +102,71 @@ def _signature(params, every):
     return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves), every
 
 
-def _compile_all(runs) -> dict:
-    """`_signature` -> executable for every run, each distinct one lowered in turn and
-    compiled in a pool of threads (one per core this process may use)."""
+def _compile_all(runs, beside=None) -> dict:
+    """`_signature` -> executable for every run, each distinct one lowered in turn while
+    earlier ones compile, one per core this process may use (one while ``beside`` is
+    set)."""
     todo = {}
     for params, every in runs:
         key = _signature(params, every)
         if key not in _EXECUTABLES and key not in todo:
             todo[key] = (params, every)
-    if todo:
-        workers = max(1, min(len(todo), len(os.sched_getaffinity(0))))
-        with ThreadPoolExecutor(workers) as pool:
-            futures = {
-                key: pool.submit(simulate_batch.lower(params, trace_every=every).compile,
-                                 _compiler_options(params))
-                for key, (params, every) in todo.items()
-            }  # fmt: skip
-            for key, future in futures.items():
-                _EXECUTABLES[key] = future.result()
+    cores = len(os.sched_getaffinity(0))
+    compiling = []  # (key, Background) in flight
+    for key, (params, every) in todo.items():
+        lowered = simulate_batch.lower(params, trace_every=every)
+        while len(compiling) >= (1 if beside is not None and beside.is_set() else cores):
+            _finish(*compiling.pop(0))
+        compiling.append((key, Background(lowered.compile, _compiler_options(params))))
+    for job in compiling:
+        _finish(*job)
     return {key: _EXECUTABLES[key] for key in map(lambda r: _signature(*r), runs)}
+
+
+def _finish(key, compiling):
+    _EXECUTABLES[key] = compiling.wait()
+
+
+class Ahead:
+    """The report's runs that do not depend on the tuned gains (the initial gains', the
+    compared controllers'), started beside the tuner, which leaves part of the cores
+    idle; they compile every kernel the tuned gains' runs need too. `evaluate` waits."""
+
+    def __init__(self, problem):
+        plans = {k: p for k, p in _plans(problem, None).items() if k[1] != TUNED}
+        self.beside = threading.Event()
+        self.beside.set()
+        self._runs = Background(
+            lambda: dict(zip(plans, run_planned(list(plans.values()), self.beside)))
+        )
+
+    def wait(self) -> dict:
+        """``(set, label) -> runs``, the compiles left sped up (the tuner is done)."""
+        self.beside.clear()
+        return self._runs.wait()
+
+
+class Background:
+    """``fn(*args, **kwargs)`` in a daemon thread (an interrupted job does not wait for
+    it); `wait` returns its value or raises what it raised."""
+
+    def __init__(self, fn, *args, **kwargs):
+        self._value, self._error = None, None
+
+        def run():
+            try:
+                self._value = fn(*args, **kwargs)
+            except BaseException as e:  # handed to wait()
+                self._error = e
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def wait(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
 
 
 # A report kernel runs once, and the held-out and stress sets are small: below this many
@@ -139,30 +188,37 @@ def _trace_every(n_rate: int, points: int = 2000) -> int:
     return every
 
 
-def evaluate(problem, theta) -> dict:
+def evaluate(problem, theta, ahead: Ahead | None = None) -> dict:
     """Every run of the report on the exact model: ``label -> [(metrics, traces) per
     group]`` on the held-out set, and under `STRESS` the same (no traces) on the stress
     scenarios (empty when the job has none). All of them are planned first, so that
-    every distinct structure compiles once (`run_planned`)."""
-    job = problem.job
-    labels = [INITIAL, TUNED, *job.compare]
-    plans = _plans(problem, problem.heldout, theta, traces=True)
-    if problem.stress:
-        plans += _plans(problem, problem.stress, theta, traces=False)
-    done = run_planned(plans)
-    runs = dict(zip(labels, done[: len(labels)]))
-    runs[STRESS] = dict(zip(labels, done[len(labels) :]))
+    every distinct structure compiles once (`run_planned`); those ``ahead`` ran
+    (`Ahead`) are taken from it."""
+    labels = [INITIAL, TUNED, *problem.job.compare]
+    plans = _plans(problem, theta)
+    done = dict(ahead.wait()) if ahead is not None else {}
+    rest = {k: p for k, p in plans.items() if k not in done}
+    done.update(zip(rest, run_planned(list(rest.values()))))
+    runs = {label: done[(HELDOUT, label)] for label in labels}
+    runs[STRESS] = {label: done[(STRESS, label)] for label in labels if (STRESS, label) in done}
     return runs
 
 
-def _plans(problem, sets, theta, traces) -> list:
-    """One plan per label (initial, tuned, each compared controller) on ``sets``."""
+def _plans(problem, theta) -> dict:
+    """``(set, label) -> plan`` for the held-out set (with traces), then the stress set:
+    the initial gains, the tuned gains ``theta`` (none for None), each compared
+    controller."""
     job, tuned = problem.job, problem.tuned
-    return [
-        _plan_set(sets[job.controller], tuned, tuned.init_theta(), traces),
-        _plan_set(sets[job.controller], tuned, theta, traces),
-        *(_plan_set(sets[c], None, None, False) for c in job.compare),
-    ]
+    plans = {}
+    for name, sets, traces in ((HELDOUT, problem.heldout, True), (STRESS, problem.stress, False)):
+        if not sets:
+            continue
+        plans[name, INITIAL] = _plan_set(sets[job.controller], tuned, tuned.init_theta(), traces)
+        if theta is not None:
+            plans[name, TUNED] = _plan_set(sets[job.controller], tuned, theta, traces)
+        for c in job.compare:
+            plans[name, c] = _plan_set(sets[c], None, None, False)
+    return plans
 
 
 def summarize(problem, runs) -> dict:

@@ -47,6 +47,7 @@ def _run(problem, method, out, resume, progress, on_step, report, t0, extra=None
     """problem (the job, prepared) -> method -> result -> report; each file written once."""
     if not resume:
         (out / _checkpoint.NAME).unlink(missing_ok=True)
+    ahead = _report.Ahead(problem) if report else None
     result = METHODS[method](problem, out, resume=resume, progress=progress,
                              on_step=on_step, **(extra or {}))  # fmt: skip
     _report.write_history(out, result.history, result.widths_history)
@@ -54,7 +55,7 @@ def _run(problem, method, out, resume, progress, on_step, report, t0, extra=None
     summary = None
     if report:
         t1 = time.perf_counter()
-        runs = _report.evaluate(problem, result.theta)
+        runs = _report.evaluate(problem, result.theta, ahead)
         t2 = time.perf_counter()  # the report's files are written after: not timed
         timing = {"tuning_s": t1 - t0, "report_s": t2 - t1, "total_s": t2 - t0}
         summary = _report.write_report(problem, result, runs, out,
