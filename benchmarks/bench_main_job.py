@@ -6,9 +6,9 @@ reading the cache of the last run.
     python benchmarks/bench_main_job.py OLD_TREE [NEW_TREE] [--rounds 2] [--out runs/bench_main]
 
 A tree is a checkout's root (``git worktree add /tmp/old COMMIT``; NEW_TREE defaults to
-this one), run with this environment's Python. A tree whose ``jaxlos tune`` command comes
-from a top-level ``tuning`` package (older builds) is run through it. Prints each run's
-seconds (the process, and the job's own "whole job" line) and its held-out result.
+this one), run from its own source with this environment's Python and packages. Prints
+each run's seconds (the process, and the job's own "whole job" line) and its held-out
+result.
 """
 
 import argparse
@@ -23,15 +23,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# Each tree runs its own source: its jaxlos first on the path, and its top-level tuning/
+# folder as the `tune` command (installed, it is jaxlos.tuning; older trees named it so).
 RUN = """
 import sys
 sys.path.insert(0, {tree!r})
+from importlib.metadata import EntryPoint
 import jaxlos.cli as cli
-from pathlib import Path
-if (Path({tree!r}) / "tuning" / "cli.py").exists() and not (Path({tree!r}) / "jaxlos" / "tuning").exists():
-    from importlib.metadata import EntryPoint  # an older tree: the tuner was `tuning`
-    tune = [EntryPoint(name="tune", value="tuning.cli:register", group="jaxlos.commands")]
-    cli.entry_points = lambda group: tune
+tune = [EntryPoint(name="tune", value="tuning.cli:register", group="jaxlos.commands")]
+cli.entry_points = lambda group: tune
 sys.exit(cli.main(["tune", {job!r}, "--out", {out!r}, "--overwrite", "--no-progress"]))
 """
 

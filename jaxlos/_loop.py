@@ -441,14 +441,17 @@ def _simulate(
 
 
 def _as_is(fn, in_axes=None, out_axes=None):
+    """One variant's function, for one variant."""
     return fn
 
 
 def _each(fn, in_axes=0, out_axes=0):
+    """One variant's function over the leading variant axis (``jax.vmap``)."""
     return jax.vmap(fn, in_axes=in_axes, out_axes=out_axes)
 
 
 def _inputs_axes(inputs):
+    """`StepInputs`' variant axes in a batched loop: the sample index is shared."""
     return StepInputs(None, 0, None if inputs.hardware_noise is None else 0)
 
 
