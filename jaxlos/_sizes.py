@@ -3,8 +3,6 @@ of one chunk, of the traces, of the results table, the variant count of a sweep)
 past a limit with the estimate and the key to change. ``--allow-large`` lifts the limits
 for those who mean it (a sweep's chunks still keep to its memory budget)."""
 
-import dataclasses
-import functools
 import math
 
 import jax
@@ -59,17 +57,20 @@ def delay_bytes(params, itemsize=8) -> int:
 
 
 def trace_bytes(params) -> int:
-    """Bytes of a simulate's traces (every rate-loop sample kept): the traces of one
-    sample, from the traced shapes of a one-sample run, times the samples."""
-    from ._loop import _simulate
-
-    one = dataclasses.replace(
-        params, sim=dataclasses.replace(params.sim, n_rate=1, delay=min(params.sim.delay, 1))
-    )
-    shapes = jax.eval_shape(functools.partial(_simulate, trace_every=1), one).traces
-    leaves = jax.tree_util.tree_leaves(shapes)
+    """Bytes of a simulate's traces (every rate-loop sample kept): the outputs of one
+    `step`, from its traced shapes, times the samples."""
+    leaves = jax.tree_util.tree_leaves(jax.eval_shape(_one_sample, params))
     per_sample = sum(math.prod(x.shape) * x.dtype.itemsize for x in leaves)
     return int(per_sample) * int(params.sim.n_rate)
+
+
+def _one_sample(params):
+    """One rate-loop sample's outputs (a module-level function: jax keeps its trace, so
+    sizing each of a command's runs traces it once)."""
+    from ._loop import init_state, loop_params, step, step_inputs
+
+    params = loop_params(params)
+    return step(params, init_state(params), step_inputs(params, 0))[1]
 
 
 def check_delay(params, source):

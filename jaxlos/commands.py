@@ -193,7 +193,8 @@ def cmd_simulate(args):
         results = simulate_all(params, dtype)
         metrics, traces = _write_run(out, results, params, table.get("name", path.stem))
         if args.log:
-            _write_log(args, next(iter(params.values())), next(iter(traces.values())), log_axis)
+            first = next(iter(params.values()))
+            write_run_log(args.log, first, next(iter(traces.values())), log_axis, args.log_every)
     print(metrics_table(metrics))
     _warn("simulate", results)
     log = f", {args.log}" if args.log else ""
@@ -222,7 +223,9 @@ def _check_log_args(args, params):
     return axis
 
 
-def _write_log(args, params, traces, axis):
+def write_run_log(path, params, traces, axis, every=1):
+    """The log `simulate --log` writes: one run's traces (`StepOutputs` fields as arrays)
+    on ``axis``, with the base rates of ``params``, every ``every``-th sample."""
     from ._signals import value
     from .fit._log import DEG, log_columns, write_log
 
@@ -231,8 +234,8 @@ def _write_log(args, params, traces, axis):
         [np.asarray(jax.vmap(lambda tt, s=s: value(s, tt))(t)) for s in
          (params.base.p, params.base.q, params.base.r)], axis=1,
     ) * DEG  # fmt: skip
-    cols = log_columns(traces, params.axes.index(axis), base, args.log_every)
-    write_log(args.log, cols, axis)
+    cols = log_columns(traces, params.axes.index(axis), base, every)
+    write_log(path, cols, axis)
 
 
 CLAIMS = """\

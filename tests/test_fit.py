@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxlos
-from jaxlos import cli
+from jaxlos import cli, commands
 from jaxlos.fit import _log, _run
 
 CONFIG = jaxlos.shipped_configs() / "calibration.toml"
@@ -53,14 +53,39 @@ def _simulate_log(tmp, config, truth, seed, suffix=".csv", extra=()):
     return path
 
 
+def _batch_logs(tmp, config, truth, seeds):
+    """The logs `_simulate_log` writes for ``seeds``, from one batched run of them all
+    (each seed its own closed-loop run), written by the command's own log writer."""
+    import jax
+
+    overrides = {**truth, "sim.horizon": HORIZON, "metrics.steady_start": 0.1}
+    params = jaxlos.load_batch(config, {"sim.seed": np.asarray(seeds)}, overrides)
+    traces = commands._traces(jaxlos.simulate_batch(params, trace_every=1))
+    paths = []
+    for i, seed in enumerate(seeds):
+        one, run = jax.tree_util.tree_map(lambda x, i=i: x[i], (params, traces))
+        paths.append(tmp / f"log_{seed}.csv")
+        commands.write_run_log(paths[-1], one, run, one.axes[-1])
+    return paths
+
+
 def _case_logs(name, tmp_path_factory):
-    """Logs of case ``name`` over ``SEEDS`` noise seeds, each its own closed-loop run
-    (made once per module)."""
+    """Logs of case ``name`` over ``SEEDS`` noise seeds (made once per module)."""
     if name not in _LOGS:
         config, truth, _ = CASES[name]
         tmp = tmp_path_factory.mktemp(f"fitlogs_{name}")
-        _LOGS[name] = [_simulate_log(tmp, config, truth, seed) for seed in range(SEEDS)]
+        _LOGS[name] = _batch_logs(tmp, config, truth, list(range(SEEDS)))
     return _LOGS[name]
+
+
+def test_batched_logs_are_the_commands_logs(paper, tmp_path):
+    """The cases' logs, made in one batched run, are what `simulate --log` writes for
+    each seed (checked on one)."""
+    _, truth, _, logs = paper
+    mine, theirs = _log.read_log(logs[3]), _log.read_log(_simulate_log(tmp_path, CONFIG, truth, 3))
+    assert mine.axis == theirs.axis and list(mine.columns) == list(theirs.columns)
+    for k, v in theirs.columns.items():
+        np.testing.assert_allclose(mine.columns[k], v, rtol=1e-9, atol=1e-12, err_msg=k)
 
 
 @pytest.fixture(scope="module", params=[

@@ -58,9 +58,11 @@ def _run(args, cwd, env=None, timeout=600):
 
 def _dependencies(tmp: Path) -> Path:
     """A folder of links to this environment's packages, jaxlos itself left out (an
-    installed or editable jaxlos here must not shadow the one under test)."""
-    deps = tmp / "deps"
-    deps.mkdir()
+    installed or editable jaxlos here must not shadow the one under test). Named
+    site-packages, as such a folder is: hypothesis' pytest plugin takes modules outside
+    one for the user's own and parses every one of them at collection (14 s)."""
+    deps = tmp / "deps" / "site-packages"
+    deps.mkdir(parents=True)
     for folder in dict.fromkeys([sysconfig.get_path("purelib"), sysconfig.get_path("platlib")]):
         for item in Path(folder).iterdir():
             skip = item.name.startswith(("jaxlos", "__editable__")) or item.suffix == ".pth"
