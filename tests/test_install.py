@@ -151,11 +151,11 @@ def test_the_installed_copy_runs_from_another_folder(installed, tmp_path):
     assert default_job
 
     assert "--method" in _run([jaxlos_cmd, "tune", "--help"], tmp_path, env)
-    if mode == "regular":  # one short run of a whole command is enough
+    if mode == "regular":  # one short run of a whole command on a shipped config is enough
         short = ["--set", "sim.horizon=0.02", "--set", "metrics.steady_start=0.01"]
-        _run([jaxlos_cmd, "reproduce", "--out", "rep", *short], tmp_path, env)
-        for name in ("metrics.md", "metrics.json", "fig2.png", "fig7.png"):
-            assert (tmp_path / "rep" / name).is_file(), name
+        _run([jaxlos_cmd, "simulate", "case1.toml", "--out", "sim", *short], tmp_path, env)
+        for name in ("metrics.md", "metrics.json", "traces.npz", "rate_pitch.png"):
+            assert (tmp_path / "sim" / name).is_file(), name
 
 
 @pytest.mark.slow

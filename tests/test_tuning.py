@@ -59,11 +59,13 @@ def _reference_metrics(problem, theta, factor=0.0, evaluator=None):
 
 def test_widths_are_each_sites_steady_rms_per_scenario(problem, evaluator):
     """At the starting gains on the exact model: the RMS over the variants of each site's
-    steady RMS; the sliding one is the rate error's (no gyro noise here)."""
+    steady RMS, times the site's scale (FTDO level 0's a tenth); the sliding one is the
+    rate error's (no gyro noise here)."""
     ref = _reference_metrics(problem, problem.tuned.init_theta())
     widths = evaluator.widths_by_scenario()["case2"]
     for site in jaxlos.SITES:
-        want = float(np.sqrt(np.mean(np.asarray(ref[f"site_rms_{site}"]) ** 2)))
+        scale = 0.1 if site == "ftdo_0" else 1.0
+        want = scale * float(np.sqrt(np.mean(np.asarray(ref[f"site_rms_{site}"]) ** 2)))
         assert widths[site] == pytest.approx(want, rel=1e-6), site
         # Case 2 has no Coulomb friction: that site's sign multiplies 0, its RMS is 0
         assert widths[site] > 0 or site == "friction", site

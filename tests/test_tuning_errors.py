@@ -93,6 +93,15 @@ def test_explicit_widths_checked_per_site(tmp_path):
     assert e.key == "cmaes.factor"
 
 
+def test_width_scales_checked_per_site(tmp_path):
+    e = load_error(tmp_path, _set("smoothing", "scale", value={"ftdo_9": 0.5}))
+    assert e.key == "smoothing.scale.ftdo_9" and "ftdo_0" in str(e)
+    e = load_error(tmp_path, _set("smoothing", "scale", value={"ftdo_0": 0.0}))
+    assert e.key == "smoothing.scale.ftdo_0" and "> 0" in str(e)
+    e = load_error(tmp_path, _set("smoothing", "scale", value=0.5))
+    assert e.key == "smoothing.scale"
+
+
 @pytest.mark.parametrize("level", [0.0, -0.5, 1.5])
 def test_cvar_level_outside_unit_interval(tmp_path, level):
     e = load_error(tmp_path, _set("objective", "cvar_level", value=level))

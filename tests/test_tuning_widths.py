@@ -151,3 +151,22 @@ def test_a_resumed_run_smooths_with_the_moved_widths(point, tmp_path, method):
     assert [{k: v for k, v in r.items() if k != "elapsed_s"} for r in resumed.history] == strip
 
 
+def test_each_sites_width_is_its_rms_times_its_scale(tmp_path):
+    """``[smoothing] scale`` multiplies a site's RMS width (FTDO level 0's is a tenth by
+    default), per site, and the report says so."""
+    from jaxlos.tuning._report import _widths_md
+
+    from jaxlos import SITES
+
+    path = write_job(tmp_path / "scaled.toml", smoothing={"scale": {"stw_q": 2.0}})
+    problem = tuning.prepare(tuning.load_job(path))
+    ev = problem.evaluator("train")
+    rms = np.arange(1.0, len(SITES) + 1)  # site j's RMS over the variants: j + 1
+    sites = [np.broadcast_to(rms, (g.size, 1, len(SITES))) for g in problem.train.groups]
+    ev.widths = ev.widths_from(sites)
+    widths = ev.widths[0]
+    want = dict(zip(SITES, rms), ftdo_0=0.1 * 2.0, stw_q=2.0 * rms[SITES.index("stw_q")])
+    assert {k: float(widths[k][0]) for k in SITES} == pytest.approx(want)
+    sm = dict(source="rms", follow="point", factors=[1.0], scale=problem.job.smoothing.scale,
+              widths=ev.widths_by_scenario())  # fmt: skip
+    assert "ftdo_0 x 0.1, stw_q x 2" in "\n".join(_widths_md(sm))

@@ -183,9 +183,9 @@ class Evaluator:
 
     def widths_from(self, sites: list) -> list:
         """Unit widths per group from site RMS values ``(B, A, S)`` on the exact model:
-        per scenario, the RMS over its variants and the objective's axes; or the job's
-        explicit ``[smoothing] widths``."""
-        given = self.job.smoothing.widths
+        per scenario, the RMS over its variants and the objective's axes, times the site's
+        ``[smoothing] scale``; or the job's explicit ``[smoothing] widths``."""
+        given, scale = self.job.smoothing.widths, self.job.smoothing.scale
         out = []
         for group, v in zip(self.vset.groups, sites):
             v = np.asarray(v, dtype=float)
@@ -198,7 +198,7 @@ class Evaluator:
                     rows = v[start:stop, :, j]
                     rms = float(np.sqrt(np.mean(rows[np.isfinite(rows)] ** 2))) if np.isfinite(
                         rows).any() else 0.0  # fmt: skip
-                    w[k][start:stop] = rms
+                    w[k][start:stop] = scale[k] * rms
             out.append(w)
         return out
 

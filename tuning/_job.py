@@ -7,7 +7,7 @@ raised here, before any scenario is built or anything compiles. See
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
@@ -26,6 +26,10 @@ AGGREGATES = ("mean", "cvar", "smooth_max")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
 FOLLOW = ("point", "mean", "initial")  # [smoothing] follow: how the RMS widths move
+# [smoothing] scale's defaults: a site's RMS width times this. FTDO level 0's signed power
+# (exponent 2/3) smoothed at its own RMS biases the objective past what the gradient can
+# follow (measured on both shipped jobs: a tenth of it keeps the gradient informative).
+SITE_SCALE = {site: 0.1 if site == "ftdo_0" else 1.0 for site in SITES}
 MAX_FACTOR = 10.0  # largest homotopy factor: widths of ten times a site's steady RMS
 # Metrics an objective may weigh: everything but the divergence flag. Settling and
 # observer-convergence times are piecewise constant in the gains (zero gradient); they
@@ -82,6 +86,7 @@ class Smoothing:
     # point's site RMS ("point"), its geometric mean with the widths before ("mean"), or
     # the initial gains' throughout ("initial").
     follow: str = "point"
+    scale: dict = field(default_factory=lambda: dict(SITE_SCALE))  # site -> RMS multiplier
 
     def factor(self, step: int, steps: int) -> float:
         """Homotopy factor at optimizer step ``step`` of ``steps``."""
@@ -447,8 +452,19 @@ def _smoothing(root: _Reader) -> Smoothing:
         raise s.error("widths", '"rms" or a table of per-site widths (' + ", ".join(SITES) + ")",
                       widths)  # fmt: skip
     follow = s.string("follow", "point", FOLLOW)
+    scale = dict(SITE_SCALE)
+    if s.has("scale"):
+        if not isinstance(s.table["scale"], dict):
+            raise s.error("scale", "a table of per-site multipliers of the RMS widths ("
+                          + ", ".join(SITES) + ")", s.table["scale"])  # fmt: skip
+        c = s.sub("scale")
+        for key in c.table:
+            if key not in SITES:
+                raise c.error(key, "a smoothing site: " + ", ".join(SITES), key)
+            scale[key] = float(c.number(key, 1.0, positive=True))
+        c.done()
     s.done()
-    return Smoothing(tuple(float(v) for v in items), widths, follow)
+    return Smoothing(tuple(float(v) for v in items), widths, follow, scale)
 
 
 def _optimizer(root: _Reader) -> Optimizer:

@@ -433,6 +433,7 @@ def build_report(problem, result, runs) -> dict:
             "factors": list(job.smoothing.factors),
             "source": "rms" if job.smoothing.widths is None else "job",
             "follow": job.smoothing.follow,
+            "scale": job.smoothing.scale,
             "widths": result.widths,  # the last (the result check's)
             "history": result.widths_history,  # step, scenario -> site -> width
         },
@@ -694,6 +695,9 @@ def _widths_md(sm) -> list:
         how = ("each site's steady RMS on the exact model at the run's best point so far, "
                "from the initial gains on" + (" (geometric mean with the widths before)"
                                               if sm.get("follow") == "mean" else ""))
+    scaled = {k: v for k, v in sm.get("scale", {}).items() if v != 1}
+    if sm["source"] == "rms" and scaled:
+        how += " ([smoothing] scale: " + ", ".join(f"{k} x {v:g}" for k, v in scaled.items()) + ")"
     keep = sorted(set(np.linspace(0, len(history) - 1, min(6, len(history))).round().astype(int)))
     shown = [history[i] for i in keep]
     labels = ["initial" if i == 0 else "screen" if history[i]["step"] == 0
