@@ -84,8 +84,11 @@ def test_batched_logs_are_the_commands_logs(paper, tmp_path):
     _, truth, _, logs = paper
     mine, theirs = _log.read_log(logs[3]), _log.read_log(_simulate_log(tmp_path, CONFIG, truth, 3))
     assert mine.axis == theirs.axis and list(mine.columns) == list(theirs.columns)
+    import jax
+
+    rtol, atol = (1e-9, 1e-12) if jax.config.jax_enable_x64 else (1e-4, 1e-6)
     for k, v in theirs.columns.items():
-        np.testing.assert_allclose(mine.columns[k], v, rtol=1e-9, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(mine.columns[k], v, rtol=rtol, atol=atol, err_msg=k)
 
 
 @pytest.fixture(scope="module", params=[
