@@ -30,7 +30,7 @@ def _cores() -> int:
 
 
 def fast_xla_flags(environ) -> str:
-    """``environ``'s ``XLA_FLAGS`` with three XLA CPU settings merged in, which together
+    """``environ``'s ``XLA_FLAGS`` with four XLA CPU settings merged in, which together
     make the simulator several times faster on a multi-core CPU:
 
     - each ``while`` loop of up to 1 GB of state compiled as one kernel, instead of one
@@ -38,7 +38,9 @@ def fast_xla_flags(environ) -> str:
     - one jax device per core, so that `jaxlos.map_variants` splits a batch over the
       cores instead of every operation being split over a thread pool;
     - 512-bit vectors where the CPU has them (XLA prefers 256 by default; on CPUs
-      without AVX-512 the code generator keeps to what the CPU has).
+      without AVX-512 the code generator keeps to what the CPU has);
+    - the fusions around the loops emitted by XLA's older emitter, which compiles them
+      faster (a one-kernel loop is the same code under either).
 
     A flag already there is left as it is; the one-kernel option joins any
     ``--xla_backend_extra_options`` list already there."""
@@ -46,6 +48,7 @@ def fast_xla_flags(environ) -> str:
     wanted = {
         "--xla_force_host_platform_device_count": str(_cores()),
         "--xla_cpu_prefer_vector_width": "512",
+        "--xla_cpu_use_fusion_emitters": "false",
     }
     one_kernel = f"{ONE_KERNEL}=1000000000"
     for i, token in enumerate(tokens):

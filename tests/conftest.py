@@ -28,6 +28,17 @@ import tempfile  # noqa: E402
 
 import jax  # noqa: E402
 
+from jaxlos import _fast_cpu  # noqa: E402
+
+# Every test process compiles as the `jaxlos` command does (`jaxlos.use_fast_cpu`: each
+# while loop one kernel): the build users run, faster to compile and to run than XLA's
+# defaults. One device per process, though (the command's device per core is tested in
+# subprocesses: two workers on two cores); a user's own XLA_FLAGS are kept.
+_DEVICES = "--xla_force_host_platform_device_count"
+_flags = os.environ.get("XLA_FLAGS", "")
+if _DEVICES not in _flags:
+    _flags = f"{_flags} {_DEVICES}=1".strip()
+os.environ["XLA_FLAGS"] = _fast_cpu.fast_xla_flags({"XLA_FLAGS": _flags})
 jax.config.update("jax_enable_x64", os.environ.get("JAXLOS_TEST_X64", "1") != "0")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 

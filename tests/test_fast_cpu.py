@@ -22,6 +22,7 @@ def test_fast_xla_flags_merge_into_the_users_own():
     assert f"--xla_force_host_platform_device_count={cores}" in flags.split()
     assert ONE_KERNEL in flags.split()
     assert "--xla_cpu_prefer_vector_width=512" in flags.split()
+    assert "--xla_cpu_use_fusion_emitters=false" in flags.split()
     mine = "--xla_force_host_platform_device_count=1 --xla_cpu_prefer_vector_width=256"
     flags = _fast_cpu.fast_xla_flags({"XLA_FLAGS": mine})
     assert flags.startswith(mine) and flags.count("device_count") == 1
