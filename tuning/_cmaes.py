@@ -12,12 +12,15 @@ and cost accounting as the gradient method.
 import pickle
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cma
 import jax.numpy as jnp
 import numpy as np
 
 from jaxlos import ConfigError
+
+if TYPE_CHECKING:
+    import cma
 
 from . import _checkpoint
 from ._runner import (
@@ -44,7 +47,9 @@ class _Normal:
         return self.rng.standard_normal(shape)
 
 
-def _strategy(job, theta0) -> cma.CMAEvolutionStrategy:
+def _strategy(job, theta0) -> "cma.CMAEvolutionStrategy":
+    import cma  # here, not at the top: pycma loads matplotlib and scipy.stats (1.2 s)
+
     options = {
         "popsize": job.cmaes.population,
         "randn": _Normal(job.train.seed),
@@ -56,11 +61,17 @@ def _strategy(job, theta0) -> cma.CMAEvolutionStrategy:
     return cma.CMAEvolutionStrategy(np.asarray(theta0, float), job.cmaes.sigma_init, options)
 
 
+def _injection_warning() -> type:
+    from cma.evolution_strategy import InjectionWarning
+
+    return InjectionWarning
+
+
 def _save_strategy(es) -> np.ndarray:
     return np.frombuffer(pickle.dumps(es), np.uint8)
 
 
-def _load_strategy(out, arrays) -> cma.CMAEvolutionStrategy:
+def _load_strategy(out, arrays) -> "cma.CMAEvolutionStrategy":
     if "es" not in arrays:
         raise ConfigError(
             Path(out) / _checkpoint.NAME, "es",
@@ -154,7 +165,7 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
         told = np.where(finite, fitness, np.inf if finite.any() else 0.0)
         # An injected candidate the bounds moved is told as a plain sample: pycma warns.
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", cma.evolution_strategy.InjectionWarning)
+            warnings.simplefilter("ignore", _injection_warning())
             es.tell(_told_solutions(asked, population), told.tolist())
         i = int(np.argmin(np.where(finite, fitness, np.inf)))
         gen_best = float(fitness[i]) if finite.any() else float("nan")
