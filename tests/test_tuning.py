@@ -406,6 +406,7 @@ def test_reverse_mode_runs_under_the_commands_devices(tmp_path):
         gradient={"mode": "reverse"},
         optimizer={"steps": 1, "eval_every": 1, "checkpoint_every": 1},
         train={"variants": 4},
+        tune={"compare": []},  # the report's compared controllers are tested in-process
     )  # fmt: skip  (4: split over 2 devices)
     cmd = [sys.executable, "-m", "jaxlos.cli", "tune", str(path), "--out", str(tmp_path / "o"),
            "--no-progress"]  # fmt: skip
