@@ -19,9 +19,6 @@ import numpy as np
 
 from jaxlos import ConfigError
 
-if TYPE_CHECKING:
-    import cma
-
 from . import _checkpoint
 from ._runner import (
     Clock,
@@ -33,6 +30,9 @@ from ._runner import (
     restore_widths,
     screen,
 )
+
+if TYPE_CHECKING:
+    import cma
 
 
 class _Normal:
@@ -59,12 +59,6 @@ def _strategy(job, theta0) -> "cma.CMAEvolutionStrategy":
         "verb_disp": 0,
     }  # the run lasts `generations`: pycma's stopping rules (es.stop()) are not consulted
     return cma.CMAEvolutionStrategy(np.asarray(theta0, float), job.cmaes.sigma_init, options)
-
-
-def _injection_warning() -> type:
-    from cma.evolution_strategy import InjectionWarning
-
-    return InjectionWarning
 
 
 def _save_strategy(es) -> np.ndarray:
@@ -115,6 +109,8 @@ def checkpoint_shapes(problem) -> dict:
 
 
 def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result:
+    from cma.evolution_strategy import InjectionWarning  # pycma: see `_strategy`
+
     job = problem.job
     ev = problem.evaluator("train")
     tuned = problem.tuned
@@ -165,7 +161,7 @@ def run_cmaes(problem, out, resume=False, progress=True, on_step=None) -> Result
         told = np.where(finite, fitness, np.inf if finite.any() else 0.0)
         # An injected candidate the bounds moved is told as a plain sample: pycma warns.
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", _injection_warning())
+            warnings.simplefilter("ignore", InjectionWarning)
             es.tell(_told_solutions(asked, population), told.tolist())
         i = int(np.argmin(np.where(finite, fitness, np.inf)))
         gen_best = float(fitness[i]) if finite.any() else float("nan")
