@@ -328,10 +328,11 @@ def step_inputs(params: Params, index) -> StepInputs:
     )
 
 
-def init_metrics(params: Params) -> tuple:
-    """The in-scan metric accumulators (one per driven axis), before the first sample."""
+def init_metrics(params: Params, sites: bool = False) -> tuple:
+    """The in-scan metric accumulators (one per driven axis), before the first sample;
+    ``sites``: the ``site_rms_*`` metrics too (see `simulate`)."""
     dtype = jnp.result_type(params.sim.dt)
-    return tuple(_metrics.init(dtype) for _ in params.axes)
+    return tuple(_metrics.init(dtype, sites) for _ in params.axes)
 
 
 def update_metrics(params: Params, accs: tuple, outputs: StepOutputs) -> tuple:
@@ -369,6 +370,7 @@ def _simulate(
     trace_every: int | None = None,
     checkpoint: bool = False,
     window: int = 0,
+    sites: bool = False,
     batched: bool = False,
 ) -> SimResult:
     # batched: ``params`` hold a leading variant axis, and each per-variant function is
@@ -405,7 +407,7 @@ def _simulate(
             return jax.lax.scan(sample, carry, inputs)
         return jax.lax.scan(metrics_only, carry, inputs)[0], None
 
-    carry = (each(init_state)(params), each(init_metrics)(params))
+    carry = (each(init_state)(params), each(functools.partial(init_metrics, sites=sites))(params))
     if not batched:
         carry = _batched_like(sim.dt, carry)
     if trace_every is None:
@@ -464,7 +466,7 @@ def _batched_like(ref, tree):
     return jax.tree_util.tree_map(lambda x: jnp.where(keep, x, x), tree)
 
 
-_STATIC = ("trace_every", "checkpoint", "window")
+_STATIC = ("trace_every", "checkpoint", "window", "sites")
 
 
 def _count(name, value, what, least):
@@ -485,7 +487,9 @@ def _one_variant_ranks(mode, pitch, yaw, leaves):
     return ranks if len(ranks) == leaves else None
 
 
-def check_call(name, params, trace_every=None, checkpoint=False, window=0, batched=False):
+def check_call(
+    name, params, trace_every=None, checkpoint=False, window=0, sites=False, batched=False
+):
     """What `simulate` / `simulate_batch` check before tracing: the kind of ``params`` and
     the options, as the config loader checks a file (TypeError for a wrong kind,
     ValueError for a wrong value, each saying what was expected), and that every leaf has
@@ -504,6 +508,8 @@ def check_call(name, params, trace_every=None, checkpoint=False, window=0, batch
             )
     if not isinstance(checkpoint, (bool, np.bool_)):
         raise TypeError(f"{name}: expected checkpoint = True or False, got {checkpoint!r}")
+    if not isinstance(sites, (bool, np.bool_)):
+        raise TypeError(f"{name}: expected sites = True or False, got {sites!r}")
     _count(name, window, "window = an integer >= 0 of rate-loop samples (0: exact)", 0)
     if isinstance(params.plant, _params.LoopPlant):
         return
@@ -551,10 +557,10 @@ class _Checked:
         functools.update_wrapper(self, jitted)
         self.__name__ = self.__qualname__ = name
 
-    def __call__(self, params, trace_every=None, checkpoint=False, window=0):
-        check_call(self._name, params, trace_every, checkpoint, window, self._batched)
+    def __call__(self, params, trace_every=None, checkpoint=False, window=0, sites=False):
+        check_call(self._name, params, trace_every, checkpoint, window, sites, self._batched)
         return self._jitted(params, trace_every=trace_every, checkpoint=checkpoint,
-                            window=window)  # fmt: skip
+                            window=window, sites=sites)  # fmt: skip
 
     def __getattr__(self, attr):
         return getattr(self._jitted, attr)
@@ -575,6 +581,9 @@ Args:
         horizon: the state's tangent is dropped every ``window`` rate samples, so each
         parameter's effect is followed for that long only (a truncated sensitivity).
         The values are unchanged; ``0`` (default) gives the exact derivative.
+    sites: add each sign site's steady RMS argument to the metrics (``site_rms_<site>``,
+        see `SITES`), what smoothing widths are sized from. Off by default: carrying them
+        slows the loop by about a tenth; the other metrics are the same either way.
 Returns:
     `SimResult` with ``metrics[axis][name]``, ``traces`` and the final loop state.
 Raises:
@@ -585,14 +594,23 @@ Raises:
 
 
 def _simulate_batch(
-    params: Params, trace_every: int | None = None, checkpoint: bool = False, window: int = 0
+    params: Params,
+    trace_every: int | None = None,
+    checkpoint: bool = False,
+    window: int = 0,
+    sites: bool = False,
 ) -> SimResult:
     """`simulate` vmapped over a leading batch axis of every leaf (see `jaxlos.batch`).
 
     With several jax devices the variants are split over them; where XLA compiles the loop
     as one kernel, they run in cache-sized passes (`_devices.map_batch`)."""
     fn = functools.partial(
-        _simulate, trace_every=trace_every, checkpoint=checkpoint, window=window, batched=True
+        _simulate,
+        trace_every=trace_every,
+        checkpoint=checkpoint,
+        window=window,
+        sites=sites,
+        batched=True,
     )
     return _devices.map_batch(fn, params)
 

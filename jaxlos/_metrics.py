@@ -60,11 +60,13 @@ class Accumulator:
     obs_e2: jax.Array
     obs_last_out: jax.Array
     bad: jax.Array
-    site_e2: dict  # site -> sum of its argument squared over the steady window
+    site_e2: dict  # site -> sum of its argument squared over the steady window ({}: none asked)
     los: "LOSAccumulator"
 
 
-def init(dtype) -> Accumulator:
+def init(dtype, sites: bool = False) -> Accumulator:
+    """The accumulators before the first sample; ``sites``: the sign sites' RMS too (the
+    ``site_rms_*`` metrics; carried only when asked, as they slow the loop by about a tenth)."""
     z = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
     never = -one  # "last time out of band": none yet
@@ -72,7 +74,8 @@ def init(dtype) -> Accumulator:
         n=z, iae=z, itae=z, ise=z, steady_n=z, steady_e2=z, steady_max=z, last_out=never,
         overshoot=jnp.asarray(-jnp.inf, dtype), iq2=z, tv_cmd=z, prev_cmd=z, ripple2=z,
         prev_error=z, n_sat=z,
-        obs_e2=z, obs_last_out=never, bad=jnp.zeros((), bool), site_e2={s: z for s in SITES},
+        obs_e2=z, obs_last_out=never, bad=jnp.zeros((), bool),
+        site_e2={s: z for s in SITES} if sites else {},
         los=LOSAccumulator(*(z for _ in range(7)), hi=-jnp.inf * one, lo=jnp.inf * one),
     )  # fmt: skip
 
@@ -109,7 +112,9 @@ def update(acc: Accumulator, sim, out, k: int) -> Accumulator:
         | ~jnp.isfinite(out.rate[k])
         | (jnp.abs(out.rate[k]) > sim.diverge_rate)
         | ~jnp.isfinite(cmd),
-        site_e2={s: acc.site_e2[s] + jnp.where(steady, out.sites[s][k] ** 2, 0.0) for s in SITES},
+        site_e2={
+            s: e2 + jnp.where(steady, out.sites[s][k] ** 2, 0.0) for s, e2 in acc.site_e2.items()
+        },
         los=_update_los(acc.los, steady, t - sim.steady_start, Ts * e),
     )
 
@@ -200,8 +205,8 @@ def finalize(acc: Accumulator, sim, has_observer: bool) -> dict:
     if has_observer:
         m["dhat_rms_error"] = _rms(acc.obs_e2 / steady_n)
         m["observer_convergence_s"] = _settled_at(acc.obs_last_out, sim.rate_period)
-    for s in SITES:
-        m[f"site_rms_{s}"] = _rms(acc.site_e2[s] / steady_n)
+    for s, e2 in acc.site_e2.items():
+        m[f"site_rms_{s}"] = _rms(e2 / steady_n)
     diverged = acc.bad | ~jnp.isfinite(m["rms_error_deg_s"])
     m["diverged"] = diverged
     # A diverged run never settles, and its share of saturated samples means nothing:

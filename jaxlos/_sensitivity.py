@@ -315,10 +315,11 @@ def _kernel(specs):
     return jax.jit(lambda p, t: map_variants(lambda pair: _lane(pair, specs), (p, t)))
 
 
-def _compiled(fn, *args):
-    """``fn`` (jitted) compiled for ``args`` ahead of the call, and the seconds it took."""
+def _compiled(fn, *args, **static):
+    """``fn`` (jitted) compiled for ``args`` (and its ``static`` options) ahead of the
+    call, and the seconds it took."""
     t0 = time.perf_counter()
-    out = fn.lower(*args).compile()
+    out = fn.lower(*args, **static).compile()
     return out, time.perf_counter() - t0
 
 
@@ -497,7 +498,7 @@ def run(plan: Plan, dtype=None) -> SensitivityResult:
     if check == "smoothed":
         batch = _smoothed(batch, {s: plan.width_factor * w for s, w in widths.items()}, dtype)
     n_dev = jax.local_device_count()
-    exact_fn, exact_compile = _compiled(simulate_batch, _pad(batch, n_dev))
+    exact_fn, exact_compile = _compiled(simulate_batch, _pad(batch, n_dev), sites=widths is None)
     t0 = time.perf_counter()
     exact = jax.tree_util.tree_map(np.asarray, exact_fn(_pad(batch, n_dev)).metrics)
     exact_run = time.perf_counter() - t0

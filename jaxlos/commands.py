@@ -63,7 +63,11 @@ def run_controllers(path, controllers, overrides=None, dtype=jnp.float64):
 
 
 def simulate_all(params: dict, dtype=jnp.float64) -> dict:
-    return {name: simulate(_cast(p, dtype), trace_every=1) for name, p in params.items()}
+    # one traced run each: the sites' RMS (in metrics.json, what widths are sized from)
+    # cost nothing that shows
+    return {
+        name: simulate(_cast(p, dtype), trace_every=1, sites=True) for name, p in params.items()
+    }
 
 
 def _cast(params, dtype):

@@ -364,7 +364,7 @@ def hardware_batch():
     p = jaxlos.load_batch(
         CONFIGS / "hardware.toml", values, {"sim.horizon": 0.01, "metrics.steady_start": 0.005}
     )
-    return p, jaxlos.simulate_batch(p, trace_every=1)
+    return p, jaxlos.simulate_batch(p, trace_every=1, sites=True)
 
 
 def test_hardware_scenario_runs_batched_with_every_effect(hardware_batch):
@@ -423,7 +423,8 @@ def test_two_axis_mode_runs_every_effect_on_yaw():
     yaw = {f"yaw.{t}": hw[t] for t in ("friction", "gyro", "current_sensor")}
     yaw["yaw.resonance"] = {"rotor_inertia": 0.004, "frequency_hz": 2000.0, "damping_ratio": 0.3}
     rigid = jaxlos.simulate(jaxlos.load_config(CONFIGS / "two_axis.toml", over)).metrics
-    built = jaxlos.simulate(jaxlos.load_config(CONFIGS / "two_axis.toml", {**over, **yaw})).metrics
+    built = jaxlos.load_config(CONFIGS / "two_axis.toml", {**over, **yaw})
+    built = jaxlos.simulate(built, sites=True).metrics
     assert int(built["yaw"]["diverged"]) == 0 and int(built["pitch"]["diverged"]) == 0
     assert (
         float(built["yaw"]["site_rms_friction"]) > 0

@@ -274,6 +274,8 @@ def test_a_run_that_does_not_diverge_says_nothing(capsys):
      (lambda p: jaxlos.simulate(p, window=-3), ValueError, "window = an integer >= 0"),
      (lambda p: jaxlos.simulate(p, window=2.5), TypeError, "window"),
      (lambda p: jaxlos.simulate(p, checkpoint="yes"), TypeError, "checkpoint = True or"),
+     (lambda p: jaxlos.simulate_batch(jaxlos.batch(p, 2), sites=1), TypeError,
+      "sites = True or False, got 1"),
      (lambda p: jaxlos.simulate_batch(p), ValueError, "leading batch axis.*sim.dt of shape"),
      (lambda p: jaxlos.simulate_batch(None), TypeError, "simulate_batch: expected params"),
      (lambda p: jaxlos.simulate(jaxlos.batch(p, 3)), ValueError, "one variant's params"),

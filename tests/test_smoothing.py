@@ -68,7 +68,7 @@ def test_each_width_acts_at_its_own_site_in_one_compile(compile_log):
     batch = jaxlos.batch(p, n + 1)
     batch = jaxlos.with_values(batch, {f"smoothing.{s}": w for s, w in widths.items()})
     before = len(compile_log)
-    m = jaxlos.simulate_batch(batch).metrics["pitch"]
+    m = jaxlos.simulate_batch(batch, sites=True).metrics["pitch"]
     assert len(compile_log) - before >= 1
     rms = np.asarray(m["rms_error_deg_s"])
     current = np.asarray(m["rms_current_a"])
@@ -81,7 +81,7 @@ def test_each_width_acts_at_its_own_site_in_one_compile(compile_log):
     # another set of widths: no recompile
     again = jaxlos.with_values(batch, {"smoothing.stw_q": np.full((n + 1,), 0.3)})
     count = len(compile_log)
-    jaxlos.simulate_batch(again)
+    jaxlos.simulate_batch(again, sites=True)
     assert len(compile_log) == count
 
 
@@ -89,9 +89,14 @@ def test_site_rms_metrics():
     """The sliding site's steady RMS is the rate error's (no gyro noise: the controller
     sees the true rate); every other site of SOSMC+FTDO and of the STW loops is active
     (the friction sign's only with a friction table);
-    PID has none of the rate-loop sites (0) but the same STW ones."""
+    PID has none of the rate-loop sites (0) but the same STW ones. They come only when
+    asked, and leave every other metric as it is, bit for bit."""
     p = jaxlos.load_config(CONFIGS / "case2.toml", SHORT)
-    m = jaxlos.simulate(p).metrics["pitch"]
+    m = jaxlos.simulate(p, sites=True).metrics["pitch"]
+    plain = jaxlos.simulate(p).metrics["pitch"]
+    assert set(m) - set(plain) == set(jaxlos.SITE_METRICS)
+    for name, value in plain.items():
+        assert np.array_equal(np.asarray(value), np.asarray(m[name]), equal_nan=True), name
     deg = 180.0 / np.pi
     assert float(m["site_rms_sliding"]) * deg == pytest.approx(float(m["rms_error_deg_s"]))
     for name in jaxlos.SITE_METRICS:
@@ -99,7 +104,7 @@ def test_site_rms_metrics():
             assert float(m[name]) > 0, name
     assert float(m["site_rms_friction"]) == 0.0
     q = jaxlos.load_config(CONFIGS / "case2.toml", {**SHORT, "pitch.controller": "pid"})
-    mq = jaxlos.simulate(q).metrics["pitch"]
+    mq = jaxlos.simulate(q, sites=True).metrics["pitch"]
     for s in ("sliding", "ftdo_0", "ftdo_1", "ftdo_2"):
         assert float(mq[f"site_rms_{s}"]) == 0.0, s
     assert float(mq["site_rms_stw_d"]) > 0 and float(mq["site_rms_stw_q"]) > 0
@@ -112,7 +117,7 @@ def test_gradient_of_an_rms_at_exactly_zero_is_zero_not_nan():
 
     def f(kp):
         q = jaxlos.with_values(p, {"pitch.gains.kp": kp})
-        m = jaxlos.simulate(q).metrics["pitch"]
+        m = jaxlos.simulate(q, sites=True).metrics["pitch"]
         return jnp.stack([m["site_rms_ftdo_0"], m["rms_error_deg_s"]])
 
     g = np.asarray(jax.jacfwd(f)(jnp.asarray(120.0, jnp.result_type(p.sim.dt))))

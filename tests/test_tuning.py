@@ -54,7 +54,7 @@ def _reference_metrics(problem, theta, factor=0.0, evaluator=None):
     def one(p):
         return problem.tuned.apply(p, jnp.asarray(theta, p.sim.dt.dtype))
 
-    return jaxlos.simulate_batch(jax.vmap(one)(params)).metrics["pitch"]
+    return jaxlos.simulate_batch(jax.vmap(one)(params), sites=True).metrics["pitch"]
 
 
 def test_widths_are_each_sites_steady_rms_per_scenario(problem, evaluator):

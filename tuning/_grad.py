@@ -66,7 +66,8 @@ def _terms(theta, p1, static: Static):
     p = static.tuned.apply(p1, theta)
     if static.probe is not None:
         return _frequency.term_values(p, static, theta.dtype)
-    m = simulate(p, window=static.window, checkpoint=static.checkpoint).metrics
+    sites = any(name in SITE_METRICS for name in static.metrics)
+    m = simulate(p, window=static.window, checkpoint=static.checkpoint, sites=sites).metrics
     dtype = theta.dtype
     return jnp.stack(
         [jnp.stack([m[a][name].astype(dtype) for name in static.metrics]) for a in static.axes]

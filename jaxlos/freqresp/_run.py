@@ -287,7 +287,7 @@ def _response(pair, k: int):
 def response_sums(params, probe: Probe, k: int, checkpoint=False, window=0, metrics=False):
     """One variant's scan with the probe window's sums (`_sums`) of axis ``k``'s rate
     error: ``dict(sums, diverged, n_sat, peak_cmd)``, and with ``metrics`` the run's
-    metrics too (``jaxlos.simulate``'s, from ``metrics.steady_start``).
+    metrics too (``jaxlos.simulate``'s with ``sites=True``, from ``metrics.steady_start``).
 
     For gradients, as in ``jaxlos.simulate``: ``checkpoint`` rematerializes the scan in
     reverse mode; ``window`` drops the state's tangent every ``window`` rate samples.
@@ -327,7 +327,7 @@ def response_sums(params, probe: Probe, k: int, checkpoint=False, window=0, metr
     if checkpoint:
         block = jax.checkpoint(block)
     z = jnp.zeros((), dtype)
-    accs = init_metrics(params) if metrics else ()
+    accs = init_metrics(params, sites=True) if metrics else ()
     carry = (init_state(params), jnp.zeros((N_SUMS,), dtype), jnp.zeros((), bool), z, z, accs)
     carry, _ = jax.lax.scan(block, carry, BLOCK * jnp.arange(sim.n_rate // BLOCK))
     _, acc, bad, n_sat, peak, accs = carry
