@@ -582,8 +582,8 @@ Args:
         parameter's effect is followed for that long only (a truncated sensitivity).
         The values are unchanged; ``0`` (default) gives the exact derivative.
     sites: add each sign site's steady RMS argument to the metrics (``site_rms_<site>``,
-        see `SITES`), what smoothing widths are sized from. Off by default: carrying them
-        slows the loop by about a tenth; the other metrics are the same either way.
+        see `SITES`), what smoothing widths are sized from. Off by default, as carrying
+        them slows the loop; the other metrics are the same either way.
 Returns:
     `SimResult` with ``metrics[axis][name]``, ``traces`` and the final loop state.
 Raises:

@@ -66,7 +66,7 @@ class Accumulator:
 
 def init(dtype, sites: bool = False) -> Accumulator:
     """The accumulators before the first sample; ``sites``: the sign sites' RMS too (the
-    ``site_rms_*`` metrics; carried only when asked, as they slow the loop by about a tenth)."""
+    ``site_rms_*`` metrics; carried only when asked, as they slow the loop)."""
     z = jnp.zeros((), dtype)
     one = jnp.ones((), dtype)
     never = -one  # "last time out of band": none yet
