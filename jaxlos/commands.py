@@ -63,8 +63,7 @@ def run_controllers(path, controllers, overrides=None, dtype=jnp.float64):
 
 
 def simulate_all(params: dict, dtype=jnp.float64) -> dict:
-    # one traced run each: the sites' RMS (in metrics.json, what widths are sized from)
-    # cost nothing that shows
+    # one traced run each: metrics.json keeps the sites' RMS (what widths are sized from)
     return {
         name: simulate(_cast(p, dtype), trace_every=1, sites=True) for name, p in params.items()
     }
