@@ -370,7 +370,7 @@ def group_by_structure(batches, extra=None) -> list:
         found.setdefault(key, []).append((label, params))
     groups = []
     for members in found.values():
-        trees = [_padded(p, members) for _, p in members]
+        trees = common_signals([p for _, p in members])
         params = trees[0] if len(trees) == 1 else jax.tree_util.tree_map(
             lambda *xs: np.concatenate(xs, axis=0), *trees
         )  # fmt: skip
@@ -386,18 +386,22 @@ def group_by_structure(batches, extra=None) -> list:
     return groups
 
 
-def _padded(params, members):
-    """Every signal padded to the most terms of each kind it has among ``members``."""
-    trees = [jax.tree_util.tree_flatten(p, is_leaf=_is_signal)[0] for _, p in members]
-    nodes, treedef = jax.tree_util.tree_flatten(params, is_leaf=_is_signal)
+def common_signals(trees: list) -> list:
+    """``trees`` (params alike but for how many terms their signals have) with every
+    signal padded to the most terms of each kind among them: terms that add nothing, so
+    that all of them run on one compiled structure."""
+    nodes = [jax.tree_util.tree_flatten(t, is_leaf=_is_signal) for t in trees]
     out = []
-    for k, node in enumerate(nodes):
-        if _is_signal(node):
-            counts = {kind: max(_signals.count(t[k], kind) for t in trees)
-                      for kind in _signals.TERMS}  # fmt: skip
-            node = _signals.padded(node, counts)
-        out.append(node)
-    return jax.tree_util.tree_unflatten(treedef, out)
+    for tree_nodes, treedef in nodes:
+        padded = []
+        for k, node in enumerate(tree_nodes):
+            if _is_signal(node):
+                counts = {kind: max(_signals.count(n[k], kind) for n, _ in nodes)
+                          for kind in _signals.TERMS}  # fmt: skip
+                node = _signals.padded(node, counts)
+            padded.append(node)
+        out.append(jax.tree_util.tree_unflatten(treedef, padded))
+    return out
 
 
 # -- chunks -----------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
 from ._resources import find_config, shipped_configs
+from ._variants import common_signals
 from .cli import HelpFormatter, warn_all_diverged, warn_all_saturated
 from .controllers import CONTROLLERS
 
@@ -54,12 +55,6 @@ def load_controllers(path, controllers, overrides=None) -> dict:
         p = _config.load_config(path, o)
         params[name or p.pitch.controller] = p
     return params
-
-
-def run_controllers(path, controllers, overrides=None, dtype=jnp.float64):
-    """Run ``path`` once per controller (same on both axes); returns name -> SimResult."""
-    params = load_controllers(path, controllers, overrides)  # all checked before a compile
-    return simulate_all(params, dtype), params
 
 
 def simulate_all(params: dict, dtype=jnp.float64) -> dict:
@@ -298,12 +293,38 @@ def cmd_reproduce(args):
         _reproduce(out, cases, overrides)
 
 
+# Observer with Table I's L against an L that bounds d's second derivative.
+OBSERVER_L = 60.0
+
+
+def _reproduce_runs(cases, overrides) -> dict:
+    """``(case, run)`` -> controller -> `Params`: each case noisy, noise-free, and the
+    observer's run at `OBSERVER_L`. The cases' disturbances have different terms; their
+    signals padded to common ones (terms that add nothing), each controller compiles
+    once per noise setting instead of once per case as well."""
+    quiet = dict(overrides, **{"noise.gyro_std_deg_s": 0.0})
+    runs = {}
+    for case, path in cases.items():
+        runs[case, "noisy"] = load_controllers(path, PAPER_CONTROLLERS, overrides)
+        runs[case, "noise_free"] = load_controllers(path, PAPER_CONTROLLERS, quiet)
+        runs[case, "observer"] = load_controllers(
+            path, ["sosmc_ftdo"], dict(quiet, **{"pitch.gains.L": OBSERVER_L})
+        )
+    for name in PAPER_CONTROLLERS:
+        mine = [key for key, by_name in runs.items() if name in by_name]
+        for key, p in zip(mine, common_signals([runs[key][name] for key in mine])):
+            runs[key][name] = p
+    return runs
+
+
 def _reproduce(out, cases, overrides):
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}
-    for case, path in cases.items():
-        results, params = run_controllers(path, list(PAPER_CONTROLLERS), overrides)
+    runs = _reproduce_runs(cases, overrides)
+    for case in cases:
+        params = runs[case, "noisy"]
+        results = simulate_all(params)
         sub = out / case
         sub.mkdir(exist_ok=True)
         metrics, traces = _write_run(sub, results, params, f"Paper {case}")
@@ -323,21 +344,13 @@ def _reproduce(out, cases, overrides):
             traces, 0, "pitch", f"Fig. {fi} ({case}): q-axis current, four controllers",
             out / f"fig{fi}.png",
         )  # fmt: skip
-        clean, _ = run_controllers(
-            path, list(PAPER_CONTROLLERS), dict(overrides, **{"noise.gyro_std_deg_s": 0.0})
-        )
+        clean = simulate_all(runs[case, "noise_free"])
         noise_free[case] = _floats({c: r.metrics for c, r in clean.items()})
-        # Observer with Table I's L against an L that bounds d's second derivative.
-        big_L = 60.0
-        obs, _ = run_controllers(
-            path,
-            ["sosmc_ftdo"],
-            dict(overrides, **{"noise.gyro_std_deg_s": 0.0, "pitch.gains.L": big_L}),
-        )
+        obs = simulate_all(runs[case, "observer"])
         observer[case] = (
             noise_free[case]["sosmc_ftdo"]["pitch"]["dhat_rms_error"],
             float(obs["sosmc_ftdo"].metrics["pitch"]["dhat_rms_error"]),
-            big_L,
+            OBSERVER_L,
         )
     report = ["# Reproduction of the paper's Cases 1 and 2\n"]
     for case in cases:

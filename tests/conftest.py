@@ -110,6 +110,11 @@ def compile_log():
         def names(self):
             return _compiles[start:]
 
+        def count(self, part):
+            """The compiles of functions whose name holds ``part``; a kernel read from the
+            run's cache counts as one (its name is not known)."""
+            return sum(part in n or n == _FROM_CACHE for n in self.names())
+
     return _View()
 
 

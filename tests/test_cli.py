@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxlos import cli
+from jaxlos import cli, commands
 
 SHORT = ["--set", "sim.horizon=0.06", "--set", "metrics.steady_start=0.03"]
 
@@ -98,10 +98,13 @@ def test_set_override_syntax_errors(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_reproduce_writes_figures_and_claims(tmp_path):
+def test_reproduce_writes_figures_and_claims(tmp_path, compile_log):
     out = tmp_path / "repro"
     rc = cli.run(["reproduce", "--out", str(out), *SHORT])
     assert rc == 0
+    # the two cases share each controller's loop, noisy and noise-free (their signals
+    # padded to common terms): one compile of each (or its kernel read from the cache)
+    assert compile_log.count("_simulate") == 2 * len(commands.PAPER_CONTROLLERS)
     for k in range(2, 8):
         assert (out / f"fig{k}.png").read_bytes()[:4] == b"\x89PNG"
     data = json.loads((out / "metrics.json").read_text())
