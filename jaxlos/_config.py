@@ -85,6 +85,8 @@ class _Reader:
             raise self.error(name, "a value (required)")
         if isinstance(value, bool) or not _is_numeric(value):
             raise self.error(name, "an integer" if integer else "a number", value)
+        if type(value) is float or (type(value) is int and abs(value) <= 2**53):
+            return self._one_number(name, value, positive, nonnegative, integer)
         arr = np.asarray(value, dtype=float)
         if not np.all(np.isfinite(arr)):
             raise self.error(name, "a finite number", value)
@@ -95,6 +97,20 @@ class _Reader:
         if nonnegative and not np.all(arr >= 0):
             raise self.error(name, "a number >= 0", value)
         return arr
+
+    def _one_number(self, name, value, positive, nonnegative, integer):
+        # `number`'s checks on one Python number, without numpy's (a sweep or a tuning
+        # job loads every scenario hundreds of times)
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.error(name, "a finite number", value)
+        if integer and not x.is_integer():
+            raise self.error(name, "an integer", value)
+        if positive and not x > 0:
+            raise self.error(name, "a number > 0", value)
+        if nonnegative and not x >= 0:
+            raise self.error(name, "a number >= 0", value)
+        return np.asarray(x)
 
     def string(self, name, default, choices):
         value = self.raw(name, default)

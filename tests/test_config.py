@@ -317,3 +317,23 @@ def test_commands_find_a_shipped_config_by_its_name(tmp_path, monkeypatch):
     (tmp_path / "case2.toml").write_text("[sim]\nhorizon = 0.1\n")
     assert jaxlos.find_config("case2.toml") == Path("case2.toml")
     assert jaxlos.find_config("nope.toml") == Path("nope.toml")
+
+
+@pytest.mark.parametrize(
+    "value", [0, -1, 3, 2**53, 2**53 + 1, 2**70, 0.5, -0.0, 1e-308, 1e308, math.nan, math.inf,
+              -math.inf, 7.0, -2.5],
+)  # fmt: skip
+def test_one_python_number_is_checked_as_numpy_checks_it(value):
+    """A plain int or float takes a short path past numpy: the same value or the same
+    refusal as the value given as a numpy scalar, under every check."""
+    from jaxlos.internal import ConfigReader
+
+    def outcome(v, **checks):
+        try:
+            x = ConfigReader("f.toml", {"k": v}).number("k", **checks)
+            return "nan" if math.isnan(x) else x.item()
+        except jaxlos.ConfigError as e:
+            return e.expected
+
+    for checks in ({}, {"positive": True}, {"nonnegative": True}, {"integer": True}):
+        assert outcome(value, **checks) == outcome(np.float64(value), **checks), checks
