@@ -162,3 +162,20 @@ def no_simulate(monkeypatch):
         raise AssertionError("simulated before refusing")
 
     monkeypatch.setattr(commands, "simulate_all", boom)
+
+
+# pytest-xdist hands out whole files (`--dist loadfile`), and left to itself the files
+# with the most tests first; the longest files first instead (measured, 2 cores: over
+# 25 s each) leave the short ones to fill in at the end, so both workers end together.
+# A file not named keeps its place after them; a stale list only costs balance.
+LONGEST_FIRST = (
+    "test_fit.py", "test_tuning.py", "test_frequency_terms.py", "test_install.py",
+    "test_cli.py", "test_sensitivity.py", "test_hardware.py", "test_loop.py",
+    "test_sweep_processes.py", "test_hostile_inputs.py", "test_perf_equivalence.py",
+    "test_reliability.py", "test_controllers.py", "test_fast_cpu.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole
