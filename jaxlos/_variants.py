@@ -387,16 +387,17 @@ def group_by_structure(batches, extra=None) -> list:
 
 
 def common_signals(trees: list) -> list:
-    """``trees`` (params alike but for how many terms their signals have) with every
-    signal padded to the most terms of each kind among them: terms that add nothing, so
-    that all of them run on one compiled structure."""
-    nodes = [jax.tree_util.tree_flatten(t, is_leaf=_is_signal) for t in trees]
+    """``trees`` with every signal padded to the most terms of each kind among the trees
+    of its structure (the same tree but for how many terms its signals have): terms
+    that add nothing, so that those trees run on one compiled structure."""
+    flat = [jax.tree_util.tree_flatten(t, is_leaf=_is_signal) for t in trees]
     out = []
-    for tree_nodes, treedef in nodes:
+    for nodes, treedef in flat:
+        peers = [n for n, d in flat if d == treedef]
         padded = []
-        for k, node in enumerate(tree_nodes):
+        for k, node in enumerate(nodes):
             if _is_signal(node):
-                counts = {kind: max(_signals.count(n[k], kind) for n, _ in nodes)
+                counts = {kind: max(_signals.count(n[k], kind) for n in peers)
                           for kind in _signals.TERMS}  # fmt: skip
                 node = _signals.padded(node, counts)
             padded.append(node)

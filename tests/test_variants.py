@@ -126,3 +126,32 @@ def test_one_chunk_planner():
     assert [c.index for c in chunks] == [0, 1, 2]
     with pytest.raises(ConfigError, match="one variant needs about 100 bytes"):
         internal.plan_chunks([10], [100], 50, cap=10, source="<s>")
+
+
+def test_common_signals_pad_each_structure_with_terms_that_add_nothing():
+    """Case 1 and Case 2 (base sines and a yaw step in one, a load sine in the other) come
+    out as one structure whose signals take the same values; a tree of another structure
+    (another controller) is padded among its own kind only."""
+    from jaxlos import _signals
+    from jaxlos._variants import common_signals
+
+    def structure(params):  # what the compiled loop is specialised to
+        leaves, treedef = jax.tree_util.tree_flatten(params)
+        return treedef, [np.shape(x) for x in leaves]
+
+    one, two = (jaxlos.load_config(c, SHORT) for c in (CASE1, CASE2))
+    other = jaxlos.load_config(CASE2, {**SHORT, "pitch.controller": "pid"})
+    a, b, c = common_signals([one, two, other])
+    assert structure(one) != structure(two) and structure(a) == structure(b)
+    assert structure(c) == structure(other)  # alone of its structure: as it was
+    t = np.linspace(0.0, 2.0, 41)
+    for before, after in ((one, a), (two, b)):
+        pairs = zip(jax.tree_util.tree_leaves(before, is_leaf=_is_signal),
+                    jax.tree_util.tree_leaves(after, is_leaf=_is_signal))  # fmt: skip
+        for s0, s1 in pairs:
+            if _is_signal(s0):
+                np.testing.assert_array_equal(_signals.value(s1, t), _signals.value(s0, t))
+
+
+def _is_signal(x):
+    return isinstance(x, jaxlos.Signal)
