@@ -168,7 +168,7 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
             **_checkpoint.tree_arrays("opt", opt_state), **_checkpoint.tree_arrays("key", key),
         )  # fmt: skip
 
-    update = jax.vmap(opt.update)
+    optimizer_step = _optimizer_step(opt, tuned)
     for k in range(state["step"], steps):
         factor = job.smoothing.factor(k, steps)
         last_restart = state["restarts"][-1][0] if state["restarts"] else 0
@@ -190,10 +190,7 @@ def run_grad(problem, out, resume=False, progress=True, on_step=None,
             losses, grads = ev.values_and_grads(thetas, factor, **_given(seeds))
         finite = np.isfinite(losses) & np.all(np.isfinite(grads), axis=1)
         safe = jnp.asarray(np.where(finite[:, None], grads, 0.0), dtype)
-        updates, new_state = update(safe, opt_state, thetas)
-        moved = tuned.project(optax.apply_updates(thetas, updates))
-        thetas = _where_chains(finite, moved, thetas)  # a non-finite chain does not move
-        opt_state = _where_chains(finite, new_state, opt_state)
+        thetas, opt_state = optimizer_step(safe, opt_state, thetas, finite)
         if not finite.all():
             state["skipped"].append(k + 1)
         lead = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
@@ -308,6 +305,19 @@ def _choose_estimator(problem, ev, theta, state, check_chaos) -> str:
 
 class UninformativeGradient(UserWarning):
     """The tuner's gradient does not point where the exact model improves."""
+
+
+def _optimizer_step(opt, tuned):
+    """Every chain's optimizer step, projected into the bounds, jitted whole: run op by op,
+    its few dozen small operations would each compile on the run's first step."""
+
+    def step(grads, opt_state, thetas, finite):
+        updates, new_state = jax.vmap(opt.update)(grads, opt_state, thetas)
+        moved = tuned.project(optax.apply_updates(thetas, updates))
+        # a chain with a non-finite loss or gradient does not move
+        return _where_chains(finite, moved, thetas), _where_chains(finite, new_state, opt_state)
+
+    return jax.jit(step)
 
 
 def _where_chains(mask, new, old):
