@@ -11,6 +11,7 @@ import numpy as np
 from . import _config, _io, _plots
 from ._loop import simulate
 from ._metrics import METRICS
+from ._params import with_values
 from ._resources import find_config, shipped_configs
 from ._variants import common_signals
 from .cli import HelpFormatter, warn_all_diverged, warn_all_saturated
@@ -299,17 +300,18 @@ OBSERVER_L = 60.0
 
 def _reproduce_runs(cases, overrides) -> dict:
     """``(case, run)`` -> controller -> `Params`: each case noisy, noise-free, and the
-    observer's run at `OBSERVER_L`. The cases' disturbances have different terms; their
-    signals padded to common ones (terms that add nothing), each controller compiles
-    once per noise setting instead of once per case as well."""
-    quiet = dict(overrides, **{"noise.gyro_std_deg_s": 0.0})
+    observer's run at `OBSERVER_L`, all on one compiled loop per controller. The
+    noise-free runs are the noisy ones with the gyro's std set to 0 (its draws times
+    zero: the numbers of a run without draws), and the cases' disturbances, which have
+    different terms, are padded to common ones (terms that add nothing)."""
     runs = {}
     for case, path in cases.items():
-        runs[case, "noisy"] = load_controllers(path, PAPER_CONTROLLERS, overrides)
-        runs[case, "noise_free"] = load_controllers(path, PAPER_CONTROLLERS, quiet)
-        runs[case, "observer"] = load_controllers(
-            path, ["sosmc_ftdo"], dict(quiet, **{"pitch.gains.L": OBSERVER_L})
-        )
+        noisy = load_controllers(path, PAPER_CONTROLLERS, overrides)
+        quiet = {n: with_values(p, {"sim.gyro_std": 0.0}) for n, p in noisy.items()}
+        runs[case, "noisy"], runs[case, "noise_free"] = noisy, quiet
+        runs[case, "observer"] = {
+            "sosmc_ftdo": with_values(quiet["sosmc_ftdo"], {"pitch.gains.L": OBSERVER_L})
+        }
     for name in PAPER_CONTROLLERS:
         mine = [key for key, by_name in runs.items() if name in by_name]
         for key, p in zip(mine, common_signals([runs[key][name] for key in mine])):

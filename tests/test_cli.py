@@ -102,9 +102,9 @@ def test_reproduce_writes_figures_and_claims(tmp_path, compile_log):
     out = tmp_path / "repro"
     rc = cli.run(["reproduce", "--out", str(out), *SHORT])
     assert rc == 0
-    # the two cases share each controller's loop, noisy and noise-free (their signals
-    # padded to common terms): one compile of each (or its kernel read from the cache)
-    assert compile_log.count("_simulate") == 2 * len(commands.PAPER_CONTROLLERS)
+    # both cases, noisy and noise-free, share each controller's loop: one compile per
+    # controller (or its kernel read from the cache)
+    assert compile_log.count("_simulate") == len(commands.PAPER_CONTROLLERS)
     for k in range(2, 8):
         assert (out / f"fig{k}.png").read_bytes()[:4] == b"\x89PNG"
     data = json.loads((out / "metrics.json").read_text())
