@@ -286,12 +286,12 @@ def cmd_reproduce(args):
             )  # fmt: skip
     from ._sizes import check_simulate
 
-    for path in cases.values():  # validate before anything compiles
-        params = load_controllers(path, PAPER_CONTROLLERS, overrides)
+    runs = _reproduce_runs(cases, overrides)  # loaded and checked: nothing compiled yet
+    for case, path in cases.items():
         # each case runs its four controllers twice (noisy, noise-free), then one again
-        check_simulate(params, path, args.allow_large, repeats=2.25)
+        check_simulate(runs[case, "noisy"], path, args.allow_large, repeats=2.25)
     with _io.claim_out_dir(out, overwrite=args.overwrite) as (out, _):
-        _reproduce(out, cases, overrides)
+        _reproduce(out, runs)
 
 
 # Observer with Table I's L against an L that bounds d's second derivative.
@@ -304,26 +304,26 @@ def _reproduce_runs(cases, overrides) -> dict:
     noise-free runs are the noisy ones with the gyro's std set to 0 (its draws times
     zero: the numbers of a run without draws), and the cases' disturbances, which have
     different terms, are padded to common ones (terms that add nothing)."""
+    loaded = {case: load_controllers(path, PAPER_CONTROLLERS, overrides)
+              for case, path in cases.items()}  # fmt: skip
+    for name in PAPER_CONTROLLERS:
+        for case, p in zip(cases, common_signals([loaded[c][name] for c in cases])):
+            loaded[case][name] = p
     runs = {}
-    for case, path in cases.items():
-        noisy = load_controllers(path, PAPER_CONTROLLERS, overrides)
+    for case, noisy in loaded.items():
         quiet = {n: with_values(p, {"sim.gyro_std": 0.0}) for n, p in noisy.items()}
         runs[case, "noisy"], runs[case, "noise_free"] = noisy, quiet
         runs[case, "observer"] = {
             "sosmc_ftdo": with_values(quiet["sosmc_ftdo"], {"pitch.gains.L": OBSERVER_L})
         }
-    for name in PAPER_CONTROLLERS:
-        mine = [key for key, by_name in runs.items() if name in by_name]
-        for key, p in zip(mine, common_signals([runs[key][name] for key in mine])):
-            runs[key][name] = p
     return runs
 
 
-def _reproduce(out, cases, overrides):
+def _reproduce(out, runs):
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}
-    runs = _reproduce_runs(cases, overrides)
+    cases = list(dict.fromkeys(case for case, _ in runs))
     for case in cases:
         params = runs[case, "noisy"]
         results = simulate_all(params)
