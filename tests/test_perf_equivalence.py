@@ -7,7 +7,8 @@
 - the block-wise gyro noise against one draw per sample;
 - the RK4 stages' sin/cos rotated from the current-loop period's start (`_anchor`,
   `_fast.sin_cos_near`, signals given their sines) against evaluating each stage anew;
-- `_fast.computed_together` (several values from one fused loop) against its inputs.
+- `_fast.computed_together` (several values from one fused loop) against its inputs;
+- the libm forms are traced once per shape: one call each in the caller's trace.
 """
 
 import dataclasses
@@ -57,6 +58,24 @@ def test_sin_cos_special_values_and_derivative():
     ds = jax.grad(lambda v: _fast.sin_cos(v)[0])(t)
     dc = jax.grad(lambda v: _fast.sin_cos(v)[1])(t)
     np.testing.assert_allclose([ds, dc], [np.cos(0.7), -np.sin(0.7)], rtol=1e-6)
+
+
+def test_libm_forms_are_one_call_each_in_a_trace():
+    """`_fast`'s libm forms are traced once per argument shape and dtype: each call in a
+    trace is one call equation, and the calls of one shape share one traced body (the
+    loop calls them at every RK4 stage; traced inline they were a third of its trace)."""
+    x = jnp.linspace(0.1, 1.0, 4)
+
+    def many(v):
+        sc = [_fast.sin_cos(v * k) for k in range(1, 6)]
+        return sc, _fast.cbrt(v), _fast.log_positive(v), _fast.sin_cos_near(v, v, sc[0])
+
+    eqns = jax.make_jaxpr(many)(x).eqns
+    bodies = [e.params["call_jaxpr"].jaxpr.eqns for e in eqns if "call_jaxpr" in e.params]
+    bodies += [[e] for e in eqns if e.primitive.name == "jit"]  # log_positive: no jvp rule
+    assert len(bodies) == 8
+    assert all(len(b) == 1 and b[0].primitive.name == "jit" for b in bodies)
+    assert len({id(b[0].params["jaxpr"]) for b in bodies[:5]}) == 1  # sin_cos, traced once
 
 
 def test_cbrt_matches_libm():

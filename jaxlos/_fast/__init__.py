@@ -6,7 +6,8 @@ but the XLA settings (`jaxlos._fast_cpu`), so any layer may use it (the loop's c
 sin/cos, which needs the plant, is `jaxlos._anchor`, built from `rotate`).
 
 - `sin_cos`, `cbrt`, `log_positive`: vectorizable forms of libm functions (XLA's CPU
-  backend calls scalar libm, which keeps the loop around them from vectorizing).
+  backend calls scalar libm, which keeps the loop around them from vectorizing), each
+  traced once per shape (`traced_once`: one call in the caller's trace).
 - `rotate`, `sin_cos_near`: the (sin, cos) of an angle near one whose (sin, cos) is known.
 - `sign_and_root`: a super-twisting law's ``sign(x)`` and ``|x|^(1/2) sign(x)`` from one
   reciprocal square root.

@@ -46,6 +46,13 @@ _PIO2_64 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624879
 _PIO2_32 = (1.5703125, 4.8351287841796875e-4, 3.1385570764541626e-07, 6.0771006282767104e-11)
 
 
+def traced_once(f):
+    """``f`` as one call in the caller's trace (`jax.jit`): traced once per argument
+    shape and dtype, then reused. These functions are dozens of multiply-adds each, called
+    at every RK4 stage; XLA inlines the call back, so the compiled loop is the same."""
+    return jax.jit(f)
+
+
 def _horner(z, coefs):
     acc = coefs[-1]
     for c in coefs[-2::-1]:
@@ -68,6 +75,7 @@ def _kernel_sin_cos(r):
 
 
 @jax.custom_jvp
+@traced_once
 def sin_cos(x):
     """``(sin(x), cos(x))``, vectorizable (see above); exact derivatives."""
     f64 = x.dtype == jnp.float64
@@ -119,6 +127,7 @@ def rotate(sc, sc_delta):
 
 
 @jax.custom_jvp
+@traced_once
 def sin_cos_near(x, x0, sc0):
     """``(sin x, cos x)`` from ``sc0 = sin_cos(x0)``, for ``x`` within `SMALL_ANGLE` of ``x0``.
 
@@ -145,6 +154,7 @@ def _sin_cos_near_jvp(primals, tangents):
 _LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10  # hi: 32 bits
 
 
+@traced_once
 def log_positive(x):
     """Natural log of a positive, normal, finite ``x``, vectorizable (XLA's CPU ``log`` is
     a scalar libm call): ``x = 2^e m`` with ``m`` in [sqrt(1/2), sqrt(2)), then
@@ -172,6 +182,7 @@ def log_positive(x):
 
 
 @jax.custom_jvp
+@traced_once
 def cbrt(x):
     """Real cube root, vectorizable: musl's cbrt (bit-level first guess, polynomial, one
     Newton step) in float64; a bit-level guess and Halley steps in float32. Exact
