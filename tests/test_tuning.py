@@ -398,6 +398,7 @@ def test_cvar_is_the_mean_of_the_worst_fraction(level):
 def test_reverse_mode_runs_under_the_commands_devices(tmp_path):
     """`jaxlos tune` with reverse-mode gradients under the command's XLA settings (one
     device per core): the cotangent reaches the compiled kernel in its sharding."""
+    import os
     import subprocess
     import sys
 
@@ -410,7 +411,9 @@ def test_reverse_mode_runs_under_the_commands_devices(tmp_path):
     )  # fmt: skip  (4: split over 2 devices)
     cmd = [sys.executable, "-m", "jaxlos.cli", "tune", str(path), "--out", str(tmp_path / "o"),
            "--no-progress"]  # fmt: skip
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    # the suite's one-device XLA_FLAGS left out: the command sets its own, a device per core
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "held-out objective" in run.stdout
 
