@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _gimbal, _hardware, _motor, _signals
-from ._fast import sin_cos
+from ._fast import sin_cos, traced_once
 from ._params import Params
 
 
@@ -205,6 +205,7 @@ def rotor_acceleration(params: Params, x: PlantState, exo: Exogenous, kin, k: in
     return accel - _hardware.stator_acceleration(params, name, kin, exo)
 
 
+@traced_once  # called at each RK4 stage: traced once
 def derivative(params: Params, x: PlantState, u_d, u_q, exo: Exogenous, trig=None) -> PlantState:
     """Time derivative of the plant state (`unstack` form) with dq voltages ``u_d, u_q``
     (tuples over the axes) held; ``exo`` and ``trig`` as in `mechanics`."""

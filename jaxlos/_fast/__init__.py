@@ -6,8 +6,10 @@ but the XLA settings (`jaxlos._fast_cpu`), so any layer may use it (the loop's c
 sin/cos, which needs the plant, is `jaxlos._anchor`, built from `rotate`).
 
 - `sin_cos`, `cbrt`, `log_positive`: vectorizable forms of libm functions (XLA's CPU
-  backend calls scalar libm, which keeps the loop around them from vectorizing), each
-  traced once per shape (`traced_once`: one call in the caller's trace).
+  backend calls scalar libm, which keeps the loop around them from vectorizing).
+- `traced_once`: a function called many times per step (the libm forms, the plant's
+  derivative at each RK4 stage) as one call in the caller's trace, traced once per
+  argument shape.
 - `rotate`, `sin_cos_near`: the (sin, cos) of an angle near one whose (sin, cos) is known.
 - `sign_and_root`: a super-twisting law's ``sign(x)`` and ``|x|^(1/2) sign(x)`` from one
   reciprocal square root.
@@ -23,3 +25,4 @@ from ._libm import log_positive as log_positive
 from ._libm import rotate as rotate
 from ._libm import sin_cos as sin_cos
 from ._libm import sin_cos_near as sin_cos_near
+from ._libm import traced_once as traced_once

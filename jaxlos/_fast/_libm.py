@@ -48,8 +48,8 @@ _PIO2_32 = (1.5703125, 4.8351287841796875e-4, 3.1385570764541626e-07, 6.07710062
 
 def traced_once(f):
     """``f`` as one call in the caller's trace (`jax.jit`): traced once per argument
-    shape and dtype, then reused. These functions are dozens of multiply-adds each, called
-    at every RK4 stage; XLA inlines the call back, so the compiled loop is the same."""
+    shape and dtype, then reused, for a function of dozens of operations called many
+    times a step. XLA inlines the call back, so the compiled loop is the same."""
     return jax.jit(f)
 
 
