@@ -25,4 +25,4 @@ from ._libm import log_positive as log_positive
 from ._libm import rotate as rotate
 from ._libm import sin_cos as sin_cos
 from ._libm import sin_cos_near as sin_cos_near
-from ._libm import traced_once as traced_once
+from ._trace import traced_once as traced_once

@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ._trace import traced_once
+
 # fdlibm's __kernel_sin / __kernel_cos minimax coefficients on |r| <= pi/4 (float64) ...
 _SIN64 = (
     -1.66666666666666324348e-01,
@@ -44,13 +46,6 @@ _CBRT64 = (
 # the reduced argument keeps full precision for |x| up to ~1e6 (float64) / ~1e3 (float32).
 _PIO2_64 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624879595063154e-21)
 _PIO2_32 = (1.5703125, 4.8351287841796875e-4, 3.1385570764541626e-07, 6.0771006282767104e-11)
-
-
-def traced_once(f):
-    """``f`` as one call in the caller's trace (`jax.jit`): traced once per argument
-    shape and dtype, then reused, for a function of dozens of operations called many
-    times a step. XLA inlines the call back, so the compiled loop is the same."""
-    return jax.jit(f)
 
 
 def _horner(z, coefs):
