@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _config, _io, _plots
+from . import _config, _io
 from ._loop import simulate
 from ._metrics import METRICS
 from ._params import with_values
@@ -136,6 +136,8 @@ def check_float32(params: dict, source="--float32"):
 
 
 def _write_run(out, results, params, title):
+    from . import _plots  # matplotlib takes 0.4 s to import: not at every command's start
+
     for old in [*out.glob("rate_*.png"), *out.glob("iq_*.png"), *out.glob("dhat_*.png")]:
         old.unlink()  # --overwrite: no figure of an earlier run beside these metrics
     metrics = _floats({c: r.metrics for c, r in results.items()})
@@ -320,6 +322,8 @@ def _reproduce_runs(cases, overrides) -> dict:
 
 
 def _reproduce(out, runs):
+    from . import _plots  # as in _write_run
+
     t0 = time.perf_counter()
     figs = {"case1": (2, 3, 4), "case2": (5, 6, 7)}
     all_metrics, noise_free, observer = {}, {}, {}

@@ -24,7 +24,7 @@ from jaxlos.controllers import CONTROLLERS
 from jaxlos.freqresp import AMP_UNIT
 from jaxlos.internal import atomic_write, write_json
 
-from . import _frequency, _plots, _scenarios
+from . import _frequency, _scenarios
 from ._aggregate import aggregate, cvar
 from ._grad import exact
 
@@ -484,6 +484,8 @@ def config_decisions(job) -> list:
 def write_plots(problem, result, runs, out: Path):
     """The convergence plot and one rate-response plot per held-out scenario (variant 0,
     initial and tuned gains, exact model)."""
+    from . import _plots  # matplotlib takes 0.4 s to import: not at every command's start
+
     job = problem.job
     _plots.convergence(result, out / "convergence.png")
     if result.widths_history and job.smoothing.widths is None:
