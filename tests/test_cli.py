@@ -47,7 +47,7 @@ CONSOLE = """
 import sys, jax
 from jaxlos import cli
 cli.build_parser()  # every command registered, as at each start
-print("MATPLOTLIB_AT_START", "matplotlib" in sys.modules)
+print("AT_START", [m for m in ("matplotlib", "optax") if m in sys.modules])
 rc = cli.main(sys.argv[1:])
 print("DEVICES", jax.device_count())
 sys.exit(rc)
@@ -58,14 +58,14 @@ sys.exit(rc)
 def test_console_entry_point_runs_with_its_xla_settings(sim_all, tmp_path, x64):
     """`jaxlos simulate` as the console script runs it (a fresh process: float64, one CPU
     device per core, whole-loop kernels) gives the in-process numbers. Its start loads
-    no matplotlib (0.4 s), only the figures do."""
+    neither matplotlib (0.4 s) nor optax (0.18 s): the figures and the tuner do."""
     out = tmp_path / "console"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     args = ["simulate", "configs/case2.toml", "--controller", "all", "--out", str(out), *SHORT]
     proc = subprocess.run([sys.executable, "-c", CONSOLE, *args], env=env, check=True,
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert f"DEVICES {len(os.sched_getaffinity(0))}" in proc.stdout
-    assert "MATPLOTLIB_AT_START False" in proc.stdout
+    assert "AT_START []" in proc.stdout  # each loaded where it is used
     theirs = json.loads((out / "metrics.json").read_text())
     mine = json.loads((sim_all[1] / "metrics.json").read_text())
     assert theirs.keys() == mine.keys()

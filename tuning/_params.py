@@ -6,7 +6,6 @@ from dataclasses import dataclass, replace
 
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +77,8 @@ class TunedGains:
     def project(self, theta):
         """Nearest point of the box (optax.projections.projection_box); ``theta`` is one
         vector ``(d,)`` or a population ``(P, d)``."""
+        import optax  # as in _train.make_optimizer
+
         lower, upper = self.bounds()
         theta = jnp.asarray(theta)
         lower, upper = (

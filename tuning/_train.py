@@ -9,11 +9,11 @@ skipped (no update) and reported, never returned.
 """
 
 import warnings
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from . import _checkpoint
 from ._runner import (
@@ -27,8 +27,13 @@ from ._runner import (
     screen,
 )
 
+if TYPE_CHECKING:
+    import optax
 
-def make_optimizer(job) -> optax.GradientTransformation:
+
+def make_optimizer(job) -> "optax.GradientTransformation":
+    import optax  # here, not at the top: 0.18 s of every command's start (its parser loads this)
+
     o = job.optimizer
     if o.schedule == "constant":
         lr = optax.constant_schedule(o.learning_rate)
@@ -310,6 +315,8 @@ class UninformativeGradient(UserWarning):
 def _optimizer_step(opt, tuned):
     """Every chain's optimizer step, projected into the bounds, jitted whole: run op by op,
     its few dozen small operations would each compile on the run's first step."""
+
+    import optax
 
     def step(grads, opt_state, thetas, finite):
         updates, new_state = jax.vmap(opt.update)(grads, opt_state, thetas)
