@@ -136,7 +136,7 @@ def check_float32(params: dict, source="--float32"):
 
 
 def _write_run(out, results, params, title):
-    from . import _plots  # matplotlib takes 0.4 s to import: not at every command's start
+    from . import _plots  # here: matplotlib is slow to load, and each start imports this module
 
     for old in [*out.glob("rate_*.png"), *out.glob("iq_*.png"), *out.glob("dhat_*.png")]:
         old.unlink()  # --overwrite: no figure of an earlier run beside these metrics

@@ -58,7 +58,7 @@ sys.exit(rc)
 def test_console_entry_point_runs_with_its_xla_settings(sim_all, tmp_path, x64):
     """`jaxlos simulate` as the console script runs it (a fresh process: float64, one CPU
     device per core, whole-loop kernels) gives the in-process numbers. Its start loads
-    neither matplotlib (0.4 s) nor optax (0.18 s): the figures and the tuner do."""
+    neither matplotlib nor optax (slow imports): the figures and the tuner do."""
     out = tmp_path / "console"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     args = ["simulate", "configs/case2.toml", "--controller", "all", "--out", str(out), *SHORT]

@@ -484,7 +484,7 @@ def config_decisions(job) -> list:
 def write_plots(problem, result, runs, out: Path):
     """The convergence plot and one rate-response plot per held-out scenario (variant 0,
     initial and tuned gains, exact model)."""
-    from . import _plots  # matplotlib takes 0.4 s to import: not at every command's start
+    from . import _plots  # here: matplotlib is slow to load, and each start imports this module
 
     job = problem.job
     _plots.convergence(result, out / "convergence.png")

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 
 def make_optimizer(job) -> "optax.GradientTransformation":
-    import optax  # here, not at the top: 0.18 s of every command's start (its parser loads this)
+    import optax  # here: slow to load, and each command start imports this module
 
     o = job.optimizer
     if o.schedule == "constant":
