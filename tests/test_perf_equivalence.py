@@ -63,7 +63,7 @@ def test_sin_cos_special_values_and_derivative():
 def test_libm_forms_are_one_call_each_in_a_trace():
     """`_fast`'s libm forms are traced once per argument shape and dtype: each call in a
     trace is one call equation, and the calls of one shape share one traced body (the
-    loop calls them at every RK4 stage; traced inline they were a third of its trace)."""
+    loop calls them at every RK4 stage)."""
     x = jnp.linspace(0.1, 1.0, 4)
 
     def many(v):
